@@ -1,11 +1,18 @@
-"""Benchmarks: ``python -m sva_jax.bench sim [--batch-sizes 256 1024 4096] [--out results.json]``.
+"""Benchmarks: ``python -m sva_jax.bench {sim,models,vae} [options] [--out results.json]``.
 
 ``sim`` measures, on whatever JAX backend is active:
   * control steps/s of the vmapped env (physics substeps included) per batch size,
   * rendered frames/s of the pure-JAX renderer (agentview RGB) at one batch size,
   * compile times of each,
   * the scripted expert's success rate over randomized initial states per task.
-Numbers are printed as a table and written as JSON.
+``models`` measures, for a training preset (default ``gpu``), with freshly initialized weights:
+  * train step time, samples/s, FLOPs per step (XLA cost analysis) and MFU of the SVA finetune step
+    (VAE encoding of all frames included) at the preset's batch size,
+  * ``predict_actions`` latency at batch 1 with 100 DDPM steps,
+  * ``predict_video_and_actions`` latency at batch 1 (MaskGIT iterations x diffusion steps, VAE decode).
+``vae`` trains the preset's VAE stage for a wall-clock budget on the preset's dataset (generated
+first if missing) and reports held-out reconstruction PSNR.
+Numbers are printed and written as JSON.
 """
 
 from __future__ import annotations
@@ -42,6 +49,16 @@ def _timed(fn, *args):
     t = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     return out, time.perf_counter() - t
+
+
+def _write_json(path: str | None, results: dict) -> None:
+    """Atomically (re)write the results so far: a run cut short still leaves what it measured."""
+    if not path:
+        return
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path + ".tmp", "w") as f:
+        json.dump(results, f, indent=2)
+    os.replace(path + ".tmp", path)
 
 
 def bench_sim(cfg: SimBench) -> dict:
@@ -84,6 +101,7 @@ def bench_sim(cfg: SimBench) -> dict:
         sps = n * cfg.steps / t_run
         results["physics"][str(n)] = {"steps_per_s": sps, "compile_s": t_compile, "reset_compile_and_run_s": t_reset}
         print(f"physics batch {n:5d}: {sps:12,.0f} control steps/s  (compile {t_compile:.1f} s)", flush=True)
+        _write_json(cfg.out, results)
 
     n = cfg.render_batch
     tb, _, keys = world_batch(n)
@@ -101,6 +119,7 @@ def bench_sim(cfg: SimBench) -> dict:
     results["render"] = {"batch": n, "image_size": cfg.image_size, "frames_per_s": fps, "compile_s": t_compile,
                          "shadows": env.config.shadows}
     print(f"render batch {n} at {cfg.image_size}x{cfg.image_size}: {fps:,.0f} frames/s (compile {t_compile:.1f} s)", flush=True)
+    _write_json(cfg.out, results)
 
     ids = [i for i in range(len(tasks)) for _ in range(cfg.expert_episodes)]
     tb = env.task_batch(ids)
@@ -127,18 +146,161 @@ def bench_sim(cfg: SimBench) -> dict:
     return results
 
 
+@dataclasses.dataclass(frozen=True)
+class ModelBench:
+    preset: str = "gpu"
+    model: Literal["sva", "uva", "dp", "dp_tr"] = "sva"
+    batch_size: int | None = None  # train batch (default: the preset's finetune batch)
+    train_steps: int = 20  # timed train steps (after 3 warm-up steps)
+    latency_repeats: int = 20
+    inference_steps: int = 100  # DDPM steps of the action (and video) diffusion at inference
+    seed: int = 0
+    out: str | None = None
+
+
+def _median_latency(fn, args, repeats: int) -> float:
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def bench_models(b: ModelBench) -> dict:
+    from sva_jax import config as config_lib
+    from sva_jax.train import optim, programs, trainer
+    from sva_jax.train import policy as policy_lib
+
+    cfg = config_lib.preset(b.preset, model=b.model)
+    inf = {"num_inference_steps": b.inference_steps}
+    cfg = dataclasses.replace(
+        cfg,
+        sva=dataclasses.replace(cfg.sva, diffusion=dataclasses.replace(cfg.sva.diffusion, **inf),
+                                action_diffusion=dataclasses.replace(cfg.sva.action_diffusion, **inf)),
+        dp=dataclasses.replace(cfg.dp, diffusion=dataclasses.replace(cfg.dp.diffusion, **inf)),
+    )
+    sc = cfg.finetune if b.batch_size is None else dataclasses.replace(cfg.finetune, batch_size=b.batch_size)
+    cfg = dataclasses.replace(cfg, finetune=sc)
+    d = cfg.data
+    key = jax.random.PRNGKey(b.seed)
+    meta = {"latent_scale": 1.0}
+    program = programs.build(cfg, "finetune", programs.DataFiles((), ()), ("a task",), meta)
+    frozen = {"vae": __import__("sva_jax.models.vae", fromlist=["init"]).init(key, cfg.vae)} if cfg.uses_vae else {}
+    n, hw = sc.batch_size, (d.image_size, d.image_size, 3)
+    rng = np.random.default_rng(b.seed)
+    fake = {
+        "history": rng.uniform(-1, 1, (n, d.history) + hw).astype(np.float32),
+        "future": rng.uniform(-1, 1, (n, d.future) + hw).astype(np.float32),
+        "trace": rng.uniform(-1, 1, (n,) + hw).astype(np.float32),
+        "actions": rng.uniform(-1, 1, (n, d.chunk, 7)).astype(np.float32),
+        "has_actions": np.ones((n,), bool),
+        "language_id": np.zeros((n,), np.int32),
+    }
+    batch = jax.tree.map(jnp.asarray, program.model_inputs(fake))
+    tx, lr = optim.optimizer(sc, cfg.optim), optim.schedule(sc, cfg.optim)
+    params = program.init(key)
+    state = trainer.init_state(params, tx)
+    step = jax.jit(trainer.make_train_step(program.loss, tx, lr, cfg.optim, key), donate_argnums=(0,))
+    t = time.perf_counter()
+    lowered = step.lower(state, frozen, batch)
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - t
+    for _ in range(3):
+        state, m = compiled(state, frozen, batch)
+    jax.block_until_ready(m)
+    t = time.perf_counter()
+    for _ in range(b.train_steps):
+        state, m = compiled(state, frozen, batch)
+    jax.block_until_ready(m)
+    step_s = (time.perf_counter() - t) / b.train_steps
+    flops = trainer.step_flops(lowered)
+    peak = trainer.peak_flops(jax.devices()[0], cfg.bf16)
+    n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
+    results: dict = {
+        "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
+        "preset": b.preset, "model": b.model, "bf16": cfg.bf16, "params": n_params,
+        "train": {"batch_size": n, "step_s": step_s, "samples_per_s": n / step_s, "compile_s": compile_s,
+                  "flops_per_step": flops, "mfu": (flops / step_s / peak) if flops and peak else None,
+                  "loss": float(m["loss"])},
+    }
+    print(f"{b.model} ({n_params / 1e6:.1f} M params) train step at batch {n}: {step_s * 1e3:.1f} ms, "
+          f"{n / step_s:,.0f} samples/s, MFU {results['train']['mfu']}", flush=True)
+    _write_json(b.out, results)
+
+    ema = state["ema"]
+    one = jax.tree.map(lambda x: x[:1], batch)
+    act, predict_video, _ = policy_lib._policy_fns(cfg, ema, frozen, meta)
+    history = one["history"] if "history" in one else one["obs"]
+    args = (history, one.get("trace"), one.get("lang"), key)
+    t = time.perf_counter()
+    act_c = jax.jit(act).lower(*args).compile()
+    act_compile = time.perf_counter() - t
+    results["predict_actions"] = {"batch": 1, "ddpm_steps": b.inference_steps, "compile_s": act_compile,
+                                  "latency_s": _median_latency(act_c, args, b.latency_repeats)}
+    print(f"predict_actions batch 1, {b.inference_steps} DDPM steps: "
+          f"{results['predict_actions']['latency_s'] * 1e3:.2f} ms", flush=True)
+    _write_json(b.out, results)
+    if predict_video is not None:
+        t = time.perf_counter()
+        vid_c = jax.jit(predict_video).lower(*args).compile()
+        vid_compile = time.perf_counter() - t
+        results["predict_video_and_actions"] = {
+            "batch": 1, "ddpm_steps": b.inference_steps, "maskgit_iters": cfg.model_config().num_video_iters,
+            "compile_s": vid_compile, "latency_s": _median_latency(vid_c, args, max(3, b.latency_repeats // 4))}
+        print(f"predict_video_and_actions batch 1: {results['predict_video_and_actions']['latency_s']:.3f} s",
+              flush=True)
+    return results
+
+
+@dataclasses.dataclass(frozen=True)
+class VAEBench:
+    preset: str = "gpu"
+    minutes: float = 6.0  # wall-clock training budget (compilation included)
+    max_steps: int = 100_000
+    run_dir: str = "runs/bench-vae"
+    data_dir: str | None = None  # default: the preset's
+    out: str | None = None
+
+
+def bench_vae(b: VAEBench) -> dict:
+    from sva_jax import config as config_lib
+    from sva_jax.train import checkpoint, programs, trainer
+
+    cfg = config_lib.preset(b.preset, stage="vae", run_dir=b.run_dir, overwrite=True, time_limit_s=60 * b.minutes)
+    cfg = dataclasses.replace(cfg, vae_stage=dataclasses.replace(cfg.vae_stage, steps=b.max_steps),
+                              data=dataclasses.replace(cfg.data, data_dir=b.data_dir or cfg.data.data_dir))
+    t = time.perf_counter()
+    out = trainer.train(cfg)
+    wall = time.perf_counter() - t
+    ema, extra, step = checkpoint.final_ema(cfg.resolved_run_dir(), "vae")
+    files = programs.data_files(cfg)
+    stats = __import__("sva_jax.data.windows", fromlist=["ActionStats"]).ActionStats.from_json(extra["action_stats"])
+    spec = programs.window_spec(cfg)
+    vb = trainer.valid_batch(cfg, files.all, spec, stats, 32, actionless=True)  # held-out demos only
+    frames = np.concatenate([vb["history"], vb["future"]], axis=1)
+    metrics, _ = trainer.evaluate_vae(cfg, ema, vb, frames.reshape((-1,) + frames.shape[2:]))
+    results = {"device": str(jax.devices()[0].device_kind), "preset": b.preset, "steps": step, "wall_s": wall,
+               "image_size": cfg.vae.image_size, "latent": [cfg.vae.latent_size, cfg.vae.latent_channels],
+               "batch_size": cfg.vae_stage.batch_size, "stopped_early": "stopped_early" in out, **metrics}
+    print(f"VAE {cfg.vae.image_size}px after {step} steps ({wall / 60:.1f} min): held-out PSNR "
+          f"{metrics['valid_psnr']:.2f} dB on {metrics['valid_frames']} frames", flush=True)
+    return results
+
+
+BENCHES = {"sim": (SimBench, bench_sim), "models": (ModelBench, bench_models), "vae": (VAEBench, bench_vae)}
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
-    if not argv or argv[0] not in ("sim",):
-        print("usage: python -m sva_jax.bench sim [options]   (--help for options)", file=sys.stderr)
+    if not argv or argv[0] not in BENCHES:
+        print(f"usage: python -m sva_jax.bench {{{','.join(BENCHES)}}} [options]   (--help for options)",
+              file=sys.stderr)
         raise SystemExit(2)
-    cfg = tyro.cli(SimBench, args=argv[1:], prog="python -m sva_jax.bench sim")
-    results = bench_sim(cfg)
-    if cfg.out:
-        os.makedirs(os.path.dirname(os.path.abspath(cfg.out)), exist_ok=True)
-        with open(cfg.out + ".tmp", "w") as f:
-            json.dump(results, f, indent=2)
-        os.replace(cfg.out + ".tmp", cfg.out)
+    cls, fn = BENCHES[argv[0]]
+    cfg = tyro.cli(cls, args=argv[1:], prog=f"python -m sva_jax.bench {argv[0]}")
+    _write_json(cfg.out, fn(cfg))
 
 
 if __name__ == "__main__":

@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 
 from sva_jax.models import diffusion
+from sva_jax.models.init import init_unoptimized
 from sva_jax.models.diffusion import DiffusionConfig
 from sva_jax.models.heads import timestep_embedding
 from sva_jax.models.text import LangProjection
@@ -306,8 +307,7 @@ class DiffusionPolicy:
         self.net = DPNet(cfg)
 
     def init(self, key: Array) -> Any:
-        """Fresh parameters. Compiled without backend optimization: eager flax init compiles
-        every op separately, and XLA's CPU optimizer spends minutes on the random initializers."""
+        """Fresh parameters (see :func:`sva_jax.models.init.init_unoptimized`)."""
 
         def fn(key):
             k_params, k_batch = jax.random.split(key)
@@ -315,7 +315,7 @@ class DiffusionPolicy:
             obs, trace = self._crop(b["obs"], b.get("trace"), None)
             return self.net.init(k_params, obs, trace, b.get("lang"), b["actions"])
 
-        return jax.jit(fn, compiler_options={"xla_backend_optimization_level": 0})(key)
+        return init_unoptimized(fn, key)
 
     def _check(self, obs: Array, trace: Array | None, lang: Array | None) -> None:
         c = self.cfg

@@ -68,44 +68,52 @@ class TimestepEmbedder(nn.Module):
 
     features: int
     frequency_dim: int = 256
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, t: Array) -> Array:
-        h = nn.Dense(self.features, kernel_init=nn.initializers.normal(0.02), name="fc1")(
+        init = nn.initializers.normal(0.02)
+        h = nn.Dense(self.features, kernel_init=init, dtype=self.dtype, name="fc1")(
             timestep_embedding(t, self.frequency_dim)
         )
-        return nn.Dense(self.features, kernel_init=nn.initializers.normal(0.02), name="fc2")(nn.silu(h))
+        return nn.Dense(self.features, kernel_init=init, dtype=self.dtype, name="fc2")(nn.silu(h))
 
 
 class AdaLNResBlock(nn.Module):
     """x + gate * MLP(LN(x) * (1 + scale) + shift), (shift, scale, gate) from the condition."""
 
+    dtype: Any = jnp.float32
+
     @nn.compact
     def __call__(self, x: Array, c: Array) -> Array:
-        w = x.shape[-1]
-        shift, scale, gate = jnp.split(nn.Dense(3 * w, kernel_init=zeros, name="ada")(nn.silu(c)), 3, axis=-1)
-        h = nn.LayerNorm(use_bias=False, use_scale=False, epsilon=1e-6, name="norm")(x) * (1 + scale) + shift
-        h = nn.Dense(w, kernel_init=dense_init, name="fc1")(h)
-        h = nn.Dense(w, kernel_init=dense_init, name="fc2")(nn.silu(h))
+        w, dt = x.shape[-1], self.dtype
+        shift, scale, gate = jnp.split(nn.Dense(3 * w, kernel_init=zeros, dtype=dt, name="ada")(nn.silu(c)), 3, axis=-1)
+        h = nn.LayerNorm(use_bias=False, use_scale=False, epsilon=1e-6, dtype=dt, name="norm")(x) * (1 + scale) + shift
+        h = nn.Dense(w, kernel_init=dense_init, dtype=dt, name="fc1")(h)
+        h = nn.Dense(w, kernel_init=dense_init, dtype=dt, name="fc2")(nn.silu(h))
         return x + gate * h
 
 
 class MLPAdaLNHead(nn.Module):
-    """Epsilon predictor for items x_t (M, D) given timesteps (M,) and condition vectors (M, C)."""
+    """Epsilon predictor for items x_t (M, D) given timesteps (M,) and condition vectors (M, C).
+
+    ``dtype`` is the compute dtype of the hidden layers; the epsilon leaves in float32.
+    """
 
     cfg: HeadConfig
     out_dim: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x_t: Array, t: Array, cond: Array) -> Array:
-        w = self.cfg.width
-        x = nn.Dense(w, kernel_init=dense_init, name="input")(x_t)
-        c = TimestepEmbedder(w, name="time")(t) + nn.Dense(w, kernel_init=dense_init, name="cond")(cond)
+        w, dt = self.cfg.width, self.dtype
+        x = nn.Dense(w, kernel_init=dense_init, dtype=dt, name="input")(x_t)
+        c = TimestepEmbedder(w, dtype=dt, name="time")(t) + nn.Dense(w, kernel_init=dense_init, dtype=dt, name="cond")(cond)
         for i in range(self.cfg.depth):
-            x = AdaLNResBlock(name=f"block_{i}")(x, c)
-        shift, scale = jnp.split(nn.Dense(2 * w, kernel_init=zeros, name="final_ada")(nn.silu(c)), 2, axis=-1)
-        x = nn.LayerNorm(use_bias=False, use_scale=False, epsilon=1e-6, name="final_norm")(x) * (1 + scale) + shift
-        return nn.Dense(self.out_dim, kernel_init=zeros, name="output")(x)
+            x = AdaLNResBlock(dt, name=f"block_{i}")(x, c)
+        shift, scale = jnp.split(nn.Dense(2 * w, kernel_init=zeros, dtype=dt, name="final_ada")(nn.silu(c)), 2, axis=-1)
+        x = nn.LayerNorm(use_bias=False, use_scale=False, epsilon=1e-6, dtype=dt, name="final_norm")(x) * (1 + scale) + shift
+        return nn.Dense(self.out_dim, kernel_init=zeros, dtype=jnp.float32, name="output")(x)
 
 
 class ActionFeatures(nn.Module):

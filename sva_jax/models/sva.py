@@ -70,6 +70,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sva_jax.models import diffusion
+from sva_jax.models.init import init_unoptimized
 from sva_jax.models import vae as vae_lib
 from sva_jax.models.diffusion import DiffusionConfig
 from sva_jax.models.heads import ActionFeatures, ActionHeadConfig, HeadConfig, MLPAdaLNHead
@@ -113,8 +114,11 @@ class SVAConfig:
     num_video_iters: int = 8  # MaskGIT iterations of predict_video_and_actions (<= n*n)
     video_temperature: float = 0.95  # scales the per-step noise of video sampling
     action_temperature: float = 1.0
+    compute_dtype: str = "float32"  # "bfloat16": mixed precision (float32 parameters, bf16 matmuls)
 
     def __post_init__(self):
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"SVAConfig.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
         if self.trace_mode not in TRACE_MODES:
             raise ValueError(f"SVAConfig.trace_mode must be one of {TRACE_MODES}, got {self.trace_mode!r}")
         if self.n_history != self.n_future:
@@ -213,10 +217,11 @@ class SVANet(nn.Module):
             self.lang_proj = LangProjection(w)
             self.lang_null = self.param("lang_null", pos_init, (c.text_dim,))
             self.lang_pos = self.param("lang_pos", pos_init, (c.n_lang_tokens, w))
-        self.backbone = EncoderDecoder(c.transformer)
-        self.video_head = MLPAdaLNHead(c.video_head, ch)
+        dt = jnp.dtype(c.compute_dtype)
+        self.backbone = EncoderDecoder(c.transformer, dt)
+        self.video_head = MLPAdaLNHead(c.video_head, ch, dt)
         self.action_features = ActionFeatures(c.action_head, c.action_chunk)
-        self.action_head = MLPAdaLNHead(c.action_head.head, c.action_dim)
+        self.action_head = MLPAdaLNHead(c.action_head.head, c.action_dim, dt)
 
     def tokens_to_z(
         self,
@@ -318,14 +323,13 @@ class SVA:
         self.net = SVANet(cfg)
 
     def init(self, key: Array) -> Any:
-        """Fresh parameters. Compiled without backend optimization: eager flax init compiles
-        every op separately, and XLA's CPU optimizer spends minutes on the random initializers."""
+        """Fresh parameters (see :func:`sva_jax.models.init.init_unoptimized`)."""
 
         def fn(key):
             k_params, k_batch = jax.random.split(key)
             return self.net.init(k_params, self.cfg.fake_batch(k_batch, 1))
 
-        return jax.jit(fn, compiler_options={"xla_backend_optimization_level": 0})(key)
+        return init_unoptimized(fn, key)
 
     # ------------------------------------------------------------------ checks
     def _check(self, name: str, x: Array | None, shape: tuple[int | None, ...]) -> None:

@@ -49,14 +49,15 @@ class TransformerConfig:
 
 class SelfAttention(nn.Module):
     num_heads: int
+    dtype: Any = jnp.float32  # compute dtype (bf16 on GPU); parameters stay float32
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
         b, n, d = x.shape
-        qkv = nn.Dense(3 * d, kernel_init=dense_init, name="qkv")(x)
+        qkv = nn.Dense(3 * d, kernel_init=dense_init, dtype=self.dtype, name="qkv")(x)
         q, k, v = jnp.split(qkv.reshape(b, n, 3, self.num_heads, d // self.num_heads), 3, axis=2)
         out = jax.nn.dot_product_attention(q[:, :, 0], k[:, :, 0], v[:, :, 0])
-        return nn.Dense(d, kernel_init=dense_init, name="out")(out.reshape(b, n, d))
+        return nn.Dense(d, kernel_init=dense_init, dtype=self.dtype, name="out")(out.reshape(b, n, d))
 
 
 class Block(nn.Module):
@@ -65,32 +66,40 @@ class Block(nn.Module):
     num_heads: int
     mlp_ratio: float
     dropout: float
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: Array, train: bool) -> Array:
-        d = x.shape[-1]
+        d, dt = x.shape[-1], self.dtype
         drop = nn.Dropout(self.dropout, deterministic=not train)
-        x = x + drop(SelfAttention(self.num_heads, name="attn")(nn.LayerNorm(name="norm1")(x)))
-        h = nn.Dense(int(d * self.mlp_ratio), kernel_init=dense_init, name="fc1")(nn.LayerNorm(name="norm2")(x))
-        h = nn.Dense(d, kernel_init=dense_init, name="fc2")(drop(nn.gelu(h)))
+        x = x + drop(SelfAttention(self.num_heads, dt, name="attn")(nn.LayerNorm(dtype=dt, name="norm1")(x)))
+        h = nn.LayerNorm(dtype=dt, name="norm2")(x)
+        h = nn.Dense(int(d * self.mlp_ratio), kernel_init=dense_init, dtype=dt, name="fc1")(h)
+        h = nn.Dense(d, kernel_init=dense_init, dtype=dt, name="fc2")(drop(nn.gelu(h)))
         return x + drop(h)
 
 
 class EncoderDecoder(nn.Module):
-    """Tokens (B, L, width) with input position embeddings already added -> (B, L, width)."""
+    """Tokens (B, L, width) with input position embeddings already added -> (B, L, width) float32.
+
+    ``dtype`` is the compute dtype of the blocks (bfloat16 for mixed precision);
+    the residual stream enters and the output leaves in float32.
+    """
 
     cfg: TransformerConfig
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: Array, train: bool) -> Array:
-        c = self.cfg
+        c, dt = self.cfg, self.dtype
         seq_len = x.shape[1]
+        x = x.astype(dt)
         for i in range(c.encoder_depth):
-            x = Block(c.num_heads, c.mlp_ratio, c.dropout, name=f"encoder_{i}")(x, train)
-        x = nn.LayerNorm(name="encoder_norm")(x)
-        x = nn.Dense(c.width, kernel_init=dense_init, name="decoder_embed")(x)
-        x = x + self.param("decoder_pos", pos_init, (seq_len, c.width))
+            x = Block(c.num_heads, c.mlp_ratio, c.dropout, dt, name=f"encoder_{i}")(x, train)
+        x = nn.LayerNorm(dtype=dt, name="encoder_norm")(x)
+        x = nn.Dense(c.width, kernel_init=dense_init, dtype=dt, name="decoder_embed")(x)
+        x = x + self.param("decoder_pos", pos_init, (seq_len, c.width)).astype(dt)
         for i in range(c.decoder_depth):
-            x = Block(c.num_heads, c.mlp_ratio, c.dropout, name=f"decoder_{i}")(x, train)
-        x = nn.LayerNorm(name="decoder_norm")(x)
+            x = Block(c.num_heads, c.mlp_ratio, c.dropout, dt, name=f"decoder_{i}")(x, train)
+        x = nn.LayerNorm(dtype=jnp.float32, name="decoder_norm")(x)
         return x + self.param("output_pos", pos_init, (seq_len, c.width))

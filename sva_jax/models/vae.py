@@ -22,6 +22,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from sva_jax.models.init import init_unoptimized
+
 Array = Any
 
 
@@ -173,10 +175,9 @@ class AutoencoderKL(nn.Module):
 
 
 def init(key: Array, cfg: VAEConfig) -> Any:
-    """Parameters of a fresh VAE. Compiled without backend optimization: eager flax init compiles
-    every op separately, and XLA's CPU optimizer spends minutes on the random initializers."""
+    """Parameters of a fresh VAE (see :func:`sva_jax.models.init.init_unoptimized`)."""
     x = jnp.zeros((1, cfg.image_size, cfg.image_size, 3), jnp.float32)
-    return jax.jit(AutoencoderKL(cfg).init, compiler_options={"xla_backend_optimization_level": 0})(key, x)
+    return init_unoptimized(AutoencoderKL(cfg).init, key, x)
 
 
 def encode(params: Any, images: Array, cfg: VAEConfig) -> tuple[Array, Array]:

@@ -1,0 +1,314 @@
+"""Training configuration: one frozen dataclass tree with named presets.
+
+``python -m sva_jax.train --preset demo`` starts from :func:`preset` and every
+field below is a flag (``--optim.lr 3e-4``, ``--data.demos 20``, ...). Presets:
+
+* ``tiny``: seconds-per-stage shapes for tests (32x32 frames, 2+2 frame windows).
+* ``demo``: the built-in default; all three stages on a 2-core CPU in about 15 minutes.
+* ``gpu``: one H100 (128x128 frames, 8x8x16 latents, a 512-wide 8+8 block transformer).
+* ``paper``: UVA's base size (768 wide, 12+12 blocks), batch 256, long schedules.
+
+A config is saved as ``config.json`` in its run folder; :func:`to_json` /
+:func:`from_json` are the only (de)serializers, so a run folder always says
+exactly what produced it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from typing import Any, Literal
+
+from sva_jax.models.diffusion import DiffusionConfig
+from sva_jax.models.diffusion_policy import DPConfig
+from sva_jax.models.heads import ActionHeadConfig, HeadConfig
+from sva_jax.models.sva import SVAConfig
+from sva_jax.models.text import TextConfig
+from sva_jax.models.transformer import TransformerConfig
+from sva_jax.models.vae import VAEConfig
+
+CONFIG_FORMAT = "sva_jax.train_config/1"
+STAGES = ("vae", "pretrain", "finetune")
+MODELS = ("sva", "uva", "dp", "dp_tr")
+PRESETS = ("tiny", "demo", "gpu", "paper")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where windows come from; the dataset is generated with the scripted expert when missing."""
+
+    suite: str = "tiny"
+    data_dir: str | None = None  # None: data/{suite}-{image_size}px-{demos}demos
+    demos: int = 50  # successful demos per task when generating (LIBERO: 50)
+    valid: int = 5  # of which held out (mask/valid) for evaluation
+    image_size: int = 128  # frames and trace images, square
+    max_episode_steps: int | None = None  # cap on generated episode length (None: each task's limit)
+    actionless_tasks: tuple[str, ...] = ()  # tasks whose training split is used as video only (LIBERO-90's role)
+    extra_video: tuple[str, ...] = ()  # more HDF5 files used as actionless video (e.g. another embodiment)
+    history: int = 4  # h' frames
+    future: int = 4  # h frames
+    stride: int = 4  # control steps between frames
+    chunk: int = 16  # actions per window
+    trace_span: Literal["variable", "fixed"] = "variable"  # the paper's variable-length traces, or the ablation
+    num_workers: int = 4  # loader threads
+    prefetch: int = 4  # batches prepared ahead
+
+    def resolved_dir(self) -> str:
+        return self.data_dir or f"data/{self.suite}-{self.image_size}px-{self.demos}demos"
+
+
+@dataclasses.dataclass(frozen=True)
+class StageConfig:
+    """Length and batch of one training stage; 0 steps skips the stage."""
+
+    steps: int = 1000
+    batch_size: int = 32
+    lr: float = 1e-4  # peak learning rate
+    warmup_steps: int = 100
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """AdamW + linear warmup + cosine decay, gradient clipping, EMA (UVA's defaults)."""
+
+    b1: float = 0.9
+    b2: float = 0.95
+    weight_decay: float = 0.02  # not applied to biases, norms and other 1-D parameters
+    min_lr_ratio: float = 0.0  # cosine floor, as a fraction of the peak
+    grad_clip: float = 1.0  # global-norm clipping; 0 disables
+    ema_power: float = 0.75  # EMA decay = min(ema_max, 1 - (1 + step) ** -ema_power)
+    ema_max: float = 0.9999
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    preset: str = "demo"
+    run_dir: str | None = None  # None: runs/{preset}-{model}[-{trace_mode}][-fixed]
+    stage: Literal["all", "vae", "pretrain", "finetune"] = "all"  # "all" chains vae -> pretrain -> finetune
+    model: Literal["sva", "uva", "dp", "dp_tr"] = "sva"
+    trace_mode: Literal["channel", "sequence", "none"] = "channel"  # SVA's trace input (uva forces "none")
+    resume: bool = False  # continue the run in run_dir exactly where it stopped
+    overwrite: bool = False  # delete run_dir first (required to reuse a folder without --resume)
+    seed: int = 0
+    bf16: bool = False  # bfloat16 compute with float32 master weights (the gpu / paper presets turn it on)
+    fsdp: bool = False  # shard parameters and optimizer state over the data axis (else replicated)
+    log_every: int = 10
+    checkpoint_every: int = 500
+    sample_every: int = 0  # log decoded sample images every N steps (0: only at the end of a stage)
+    keep_checkpoints: int = 2
+    max_steps_per_invocation: int = 0  # checkpoint and exit after this many steps (0: no limit); rerun with --resume
+    time_limit_s: float = 0.0  # the same by wall-clock time of this invocation (0: no limit)
+    data: DataConfig = DataConfig()
+    text: TextConfig = TextConfig()
+    vae: VAEConfig = VAEConfig()
+    sva: SVAConfig = SVAConfig()
+    dp: DPConfig = DPConfig()
+    vae_stage: StageConfig = StageConfig(steps=3000, batch_size=64, lr=2e-4, warmup_steps=200)
+    pretrain: StageConfig = StageConfig(steps=5000, batch_size=64, lr=1e-4, warmup_steps=500)
+    finetune: StageConfig = StageConfig(steps=10000, batch_size=64, lr=1e-4, warmup_steps=500)
+    optim: OptimConfig = OptimConfig()
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            raise ValueError(f"TrainConfig.preset must be one of {PRESETS}, got {self.preset!r}")
+        if self.resume and self.overwrite:
+            raise ValueError("--resume and --overwrite contradict each other: pick one")
+        if self.model == "uva" and self.trace_mode != "none":
+            object.__setattr__(self, "trace_mode", "none")
+        for name in ("log_every", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+
+    # -- derived, one place each
+    def resolved_run_dir(self) -> str:
+        if self.run_dir:
+            return self.run_dir
+        name = f"{self.preset}-{self.model}"
+        if self.model == "sva":
+            name += f"-{self.trace_mode}"
+        if self.data.trace_span == "fixed":
+            name += "-fixed"
+        return f"runs/{name}"
+
+    @property
+    def uses_vae(self) -> bool:
+        return self.model in ("sva", "uva")
+
+    @property
+    def stages(self) -> tuple[str, ...]:
+        """Stages this run trains, in order (DP baselines train on images directly: finetune only)."""
+        wanted = STAGES if self.stage == "all" else (self.stage,)
+        if not self.uses_vae:
+            if self.stage in ("vae", "pretrain"):
+                raise ValueError(f"--model {self.model} has no {self.stage} stage (it trains on images, with actions)")
+            wanted = ("finetune",)
+        return tuple(s for s in wanted if self.stage_config(s).steps > 0)
+
+    def stage_config(self, stage: str) -> StageConfig:
+        return {"vae": self.vae_stage, "pretrain": self.pretrain, "finetune": self.finetune}[stage]
+
+    def model_config(self) -> SVAConfig | DPConfig:
+        """The policy model's config with the data-dependent fields filled in from ``data``."""
+        d = self.data
+        if self.uses_vae:
+            return dataclasses.replace(
+                self.sva,
+                trace_mode=self.trace_mode,
+                latent_size=self.vae.latent_size,
+                latent_channels=self.vae.latent_channels,
+                n_history=d.history,
+                n_future=d.future,
+                action_chunk=d.chunk,
+                action_dim=7,
+                text_dim=self.text.dim,
+                use_lang=True if self.model == "uva" else self.sva.use_lang,  # UVA is told the task in words
+                compute_dtype="bfloat16" if self.bf16 else "float32",
+            )
+        return dataclasses.replace(
+            self.dp,
+            cond_mode="trace" if self.model == "dp_tr" else "lang",
+            image_size=d.image_size,
+            horizon=d.chunk,
+            action_dim=7,
+            text_dim=self.text.dim,
+        )
+
+    def check(self) -> None:
+        """Cross-field consistency that the sub-configs cannot see on their own."""
+        if self.uses_vae and self.vae.image_size != self.data.image_size:
+            raise ValueError(
+                f"vae.image_size={self.vae.image_size} must equal data.image_size={self.data.image_size}"
+            )
+        if not self.uses_vae:
+            crop = min(self.dp.crop_size, self.data.image_size)
+            if crop != self.dp.crop_size:
+                raise ValueError(f"dp.crop_size={self.dp.crop_size} exceeds data.image_size={self.data.image_size}")
+            if self.dp.n_obs_steps > self.data.history:
+                raise ValueError(f"dp.n_obs_steps={self.dp.n_obs_steps} exceeds data.history={self.data.history}")
+        self.model_config()  # runs the model config's own validation
+
+
+def preset(name: str, **overrides) -> TrainConfig:
+    """A named preset, with top-level fields replaced by ``overrides``."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {PRESETS}")
+    return dataclasses.replace(_PRESETS[name](), **overrides)
+
+
+def _tiny() -> TrainConfig:
+    return TrainConfig(
+        preset="tiny",
+        log_every=2,
+        checkpoint_every=5,
+        data=DataConfig(demos=2, valid=1, image_size=16, max_episode_steps=40, history=2, future=2, stride=2,
+                        chunk=8, num_workers=1, prefetch=2),
+        text=TextConfig.tiny(),
+        vae=VAEConfig.tiny(),
+        sva=SVAConfig.tiny(),
+        dp=DPConfig.tiny(n_obs_steps=2),
+        vae_stage=StageConfig(steps=10, batch_size=4, lr=1e-3, warmup_steps=2),
+        pretrain=StageConfig(steps=10, batch_size=4, lr=1e-3, warmup_steps=2),
+        finetune=StageConfig(steps=10, batch_size=4, lr=1e-3, warmup_steps=2),
+    )
+
+
+def _demo() -> TrainConfig:
+    """Small enough for a 2-core CPU: 32x32 frames (rendering dominates CPU data generation), a VAE /4 to
+    the same 8x8 latent grid as ``gpu``, 8 demos per task capped at 120 steps (the expert needs <= ~90)."""
+    return TrainConfig(
+        preset="demo",
+        log_every=10,
+        checkpoint_every=100,
+        data=DataConfig(demos=8, valid=2, image_size=32, max_episode_steps=120, num_workers=2, prefetch=4),
+        text=TextConfig(dim=128),
+        vae=VAEConfig(image_size=32, ch=32, ch_mult=(1, 2, 4), num_res_blocks=1, latent_channels=8, norm_groups=16),
+        sva=SVAConfig(
+            transformer=TransformerConfig(width=128, encoder_depth=2, decoder_depth=2, num_heads=4, dropout=0.0),
+            video_head=HeadConfig(width=128, depth=2),
+            action_head=ActionHeadConfig(conv_dim=64, pool_size=4, feature_dim=128, head=HeadConfig(width=128, depth=2)),
+            diffusion=DiffusionConfig(num_inference_steps=50),
+            action_diffusion=DiffusionConfig(num_inference_steps=50, clip_sample=True),
+            diffusion_batch_mul=2,
+            num_video_iters=4,
+        ),
+        dp=DPConfig(image_size=32, crop_size=28, resnet_widths=(32, 64, 128), resnet_blocks=(1, 1, 1),
+                    down_dims=(64, 128, 256), num_keypoints=16),
+        vae_stage=StageConfig(steps=400, batch_size=16, lr=1e-3, warmup_steps=20),
+        pretrain=StageConfig(steps=300, batch_size=8, lr=3e-4, warmup_steps=20),
+        finetune=StageConfig(steps=500, batch_size=8, lr=3e-4, warmup_steps=20),
+    )
+
+
+def _gpu() -> TrainConfig:
+    return TrainConfig(preset="gpu", bf16=True, log_every=50, checkpoint_every=1000, sample_every=2000,
+                       data=DataConfig(num_workers=12, prefetch=8))
+
+
+def _paper() -> TrainConfig:
+    return TrainConfig(
+        preset="paper",
+        bf16=True,
+        log_every=100,
+        checkpoint_every=5000,
+        sample_every=10000,
+        data=DataConfig(num_workers=16, prefetch=16),
+        sva=SVAConfig(transformer=TransformerConfig(width=768, encoder_depth=12, decoder_depth=12, num_heads=12)),
+        vae_stage=StageConfig(steps=50_000, batch_size=128, lr=2e-4, warmup_steps=1000),
+        pretrain=StageConfig(steps=100_000, batch_size=256, lr=1e-4, warmup_steps=1000),
+        finetune=StageConfig(steps=100_000, batch_size=256, lr=1e-4, warmup_steps=1000),
+    )
+
+
+_PRESETS = {"tiny": _tiny, "demo": _demo, "gpu": _gpu, "paper": _paper}
+
+
+# ---------------------------------------------------------------- (de)serialization
+def to_json(cfg: Any) -> dict:
+    """A dataclass tree -> plain JSON types (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def from_json(data: dict, cls: type = TrainConfig, source: str = "config") -> Any:
+    """Inverse of :func:`to_json`; unknown or mistyped fields raise naming ``source`` and the field."""
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - fields)
+    if unknown:
+        raise ValueError(f"{source}: unknown field(s) {unknown} for {cls.__name__}")
+    kwargs = {}
+    for name, value in data.items():
+        kwargs[name] = _convert(value, hints[name], f"{source}: {cls.__name__}.{name}")
+    return cls(**kwargs)
+
+
+def _convert(value: Any, hint: Any, where: str) -> Any:
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: expected an object, got {type(value).__name__}")
+        return from_json(value, hint, where.rsplit(".", 1)[0])
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where}: expected a list, got {type(value).__name__}")
+        return tuple(value)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        if value is None:
+            return None
+        return _convert(value, args[0], where) if len(args) == 1 else value
+    return value
+
+
+def diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Dotted names of the fields where two config trees differ."""
+    ja, jb = (to_json(a), to_json(b)) if dataclasses.is_dataclass(a) else (a, b)
+    out = []
+    for key in sorted(set(ja) | set(jb)):
+        va, vb = ja.get(key), jb.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += diff(va, vb, f"{prefix}{key}.")
+        elif va != vb:
+            out.append(f"{prefix}{key}")
+    return out

@@ -1,0 +1,195 @@
+"""``python -m sva_jax.eval``: resolve the policy and the traces, run the harness, write the outputs.
+
+    python -m sva_jax.eval --traces held_out                     # latest run under runs/, 5 held-out traces x 3 seeds per task
+    python -m sva_jax.eval --traces human --run-dir runs/RUN
+    python -m sva_jax.eval --traces drawings/ --run-dir runs/RUN # TASK.png / TASK_seed<K>.png
+    python -m sva_jax.eval --policy expert --suite tiny --traces human --out runs/expert_eval/human
+
+Input problems (unknown task, unreadable trace file, trace outside the
+image, missing run folder or checkpoint) print one ``error:`` line naming
+the file and field and exit with code 2 before anything is written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+import time
+from typing import Sequence
+
+import jax
+import numpy as np
+import tyro
+
+from sva_jax.eval import episodes as episodes_lib
+from sva_jax.eval import outputs
+from sva_jax.eval.config import EvalConfig
+from sva_jax.eval.episodes import EvalInputError
+from sva_jax.eval.harness import EvalResults, evaluate, scene_env
+from sva_jax.eval.policy import as_eval_policy, expert_policy
+from sva_jax.sim import camera as camera_lib
+from sva_jax.suite import get_suite, scenes
+
+
+def _checkpoint_api(name: str):
+    """``sva_jax.train.checkpoint.<name>``, imported only when a trained run is evaluated."""
+    try:
+        from sva_jax.train import checkpoint
+    except ModuleNotFoundError as err:
+        if err.name not in ("sva_jax.train.checkpoint", "sva_jax.train"):
+            raise
+        raise EvalInputError(
+            f"loading a trained run needs sva_jax.train.checkpoint.{name}, which this installation lacks"
+        ) from None
+    return getattr(checkpoint, name)
+
+
+def resolve_run_dir(cfg: EvalConfig) -> str:
+    if cfg.run_dir is not None:
+        if not os.path.isdir(cfg.run_dir):
+            raise EvalInputError(f"{cfg.run_dir}: no such run folder (--run-dir)")
+        return cfg.run_dir
+    if not os.path.isdir(cfg.runs_root):
+        raise EvalInputError(
+            f"{cfg.runs_root}: no runs folder (--runs-root); train first (python -m sva_jax.train), "
+            "pass --run-dir, or evaluate the expert with --policy expert --suite tiny"
+        )
+    latest_run_dir = _checkpoint_api("latest_run_dir")
+    try:
+        return latest_run_dir(cfg.runs_root)
+    except FileNotFoundError as err:
+        raise EvalInputError(str(err)) from None
+
+
+def load_policy(cfg: EvalConfig):
+    """(EvalPolicy, run folder or None) for ``--policy``."""
+    if cfg.policy == "expert":
+        return expert_policy((cfg.image_size, cfg.image_size), cfg.execute_steps), None
+    run_dir = resolve_run_dir(cfg)
+    try:
+        bundle = _checkpoint_api("load_bundle")(run_dir)
+    except (EvalInputError, FileNotFoundError, ValueError, KeyError, OSError) as err:
+        raise EvalInputError(f"{run_dir}: cannot load the trained policy ({err})") from None
+    return as_eval_policy(bundle), run_dir
+
+
+def _home_pixel_fn(suite_tasks, image_hw, shadows):
+    """start_hint for PNG drawings: the gripper's pixel at the home pose, scaled to the drawing's size."""
+    import mujoco
+
+    by_name = {t.name: t for t in suite_tasks}
+    groups = scenes(suite_tasks)
+
+    def hint(task: str, drawing_hw):
+        env = scene_env(tuple(groups[by_name[task].scene]), tuple(image_hw), shadows)
+        d = mujoco.MjData(env.mj_model)
+        d.qpos[:] = env.scene.home_qpos
+        mujoco.mj_kinematics(env.mj_model, d)
+        px, _ = camera_lib.project(env.camera_static(), np.asarray(d.site_xpos[env.scene.ee_site], np.float32))
+        return np.asarray(camera_lib.rescale_pixels(px, tuple(image_hw), tuple(drawing_hw)))
+
+    return hint
+
+
+def build_episodes(cfg: EvalConfig, suite: str, image_hw: tuple[int, int], data_dir: str | None,
+                   shadows: bool = True) -> list[episodes_lib.Episode]:
+    """The episodes of ``--traces`` for the selected tasks, traces at the policy's ``image_hw``."""
+    try:
+        suite_tasks = get_suite(suite)
+    except KeyError as err:
+        raise EvalInputError(f"--suite: {err.args[0]}") from None
+    tasks = episodes_lib.select_tasks(suite_tasks, cfg.tasks)
+    names = {t.name for t in tasks}
+    if cfg.traces == "held_out":
+        if data_dir is None:
+            raise EvalInputError("--traces held_out needs the held-out demos: pass --data-dir (the folder "
+                                 "python -m sva_jax.data.generate wrote)")
+        return episodes_lib.held_out_episodes(data_dir, tasks, image_hw, per_task=cfg.traces_per_task or 5,
+                                              repeats=cfg.seeds)
+    if cfg.traces == "human":
+        eps = episodes_lib.load_trace_json(episodes_lib.human_traces_path(suite), suite_tasks, image_hw)
+    elif os.path.isdir(cfg.traces):
+        eps = episodes_lib.load_png_folder(cfg.traces, suite_tasks, image_hw,
+                                           start_hint_at=_home_pixel_fn(suite_tasks, image_hw, shadows))
+    elif cfg.traces.lower().endswith(".json") or os.path.isfile(cfg.traces):
+        if not os.path.isfile(cfg.traces):
+            raise EvalInputError(f"{cfg.traces}: no such trace file (--traces)")
+        eps = episodes_lib.load_trace_json(cfg.traces, suite_tasks, image_hw)
+    else:
+        raise EvalInputError(f"--traces {cfg.traces!r}: not held_out, human, an existing .json file or a folder "
+                             "of PNG drawings")
+    eps = [e for e in eps if e.task in names]
+    if not eps:
+        raise EvalInputError(f"--traces {cfg.traces}: no traces for the selected tasks {sorted(names)}")
+    return episodes_lib.limit_per_task(eps, cfg.traces_per_task)
+
+
+def run(cfg: EvalConfig, policy=None) -> tuple[EvalResults, str]:
+    """The whole evaluation: policy (given, or from ``cfg``), episodes, rollouts, open-loop metrics, outputs.
+
+    ``policy``: a PolicyBundle or EvalPolicy to evaluate instead of loading
+    ``cfg.run_dir`` (tests, notebooks). Returns the results and the output folder.
+    """
+    if policy is None:
+        eval_policy, run_dir = load_policy(cfg)
+    else:
+        eval_policy = as_eval_policy(policy, (cfg.image_size, cfg.image_size), cfg.execute_steps)
+        run_dir = eval_policy.bundle.run_dir if eval_policy.bundle is not None else None
+    bundle = eval_policy.bundle
+    suite = cfg.suite or (bundle.suite if bundle is not None else None)
+    if suite is None:
+        raise EvalInputError("--policy expert needs --suite (e.g. --suite tiny)")
+    data_dir = cfg.data_dir or (bundle.data_dir if bundle is not None else None)
+    if cfg.i3d_weights is not None and not os.path.isfile(cfg.i3d_weights):
+        raise EvalInputError(f"{cfg.i3d_weights}: no such I3D weights file (--i3d-weights)")
+    name = episodes_lib.trace_set_name(cfg.traces)
+    if cfg.out is not None:
+        out_dir = cfg.out
+    elif run_dir is not None:
+        out_dir = os.path.join(run_dir, "eval", name)
+    else:
+        out_dir = os.path.join(cfg.runs_root, "expert_eval", name)
+    episodes = build_episodes(cfg, suite, eval_policy.image_hw, data_dir, cfg.shadows)
+    cfg = dataclasses.replace(cfg, suite=suite)
+
+    results = evaluate(eval_policy, episodes, cfg)
+    if cfg.open_loop and cfg.traces == "held_out" and bundle is not None:
+        from sva_jax.eval.openloop import open_loop_metrics
+
+        tasks = episodes_lib.select_tasks(get_suite(suite), cfg.tasks)
+        results.metrics["open_loop"] = open_loop_metrics(
+            bundle, episodes_lib.held_out_datasets(data_dir, tasks), cfg.windows, cfg.window_batch, cfg.seed,
+            cfg.i3d_weights)
+    header = {
+        "policy": eval_policy.name,
+        "model": getattr(bundle, "model", "expert"),
+        "run_dir": run_dir,
+        "checkpoint_step": getattr(bundle, "step", None),
+        "suite": suite,
+        "trace_set": name,
+        "traces": cfg.traces,
+        "episodes": len(episodes),
+        "image_size": list(eval_policy.image_hw),
+        "execute_steps": cfg.execute_steps,
+        "device": str(jax.devices()[0].device_kind),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+    config = dataclasses.asdict(cfg)
+    out = outputs.write_outputs(results, out_dir, header, config, cfg.mcap_every, cfg.video_size)
+    return results, out
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    try:
+        cfg = tyro.cli(EvalConfig, args=argv, prog="python -m sva_jax.eval")
+    except ValueError as err:  # EvalConfig.__post_init__
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    try:
+        results, out = run(cfg)
+    except EvalInputError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    print(outputs.format_table(results.metrics))
+    print(f"\noutputs: {out}")

@@ -1,0 +1,278 @@
+"""Closed-loop, trace-steered rollouts of a whole suite as one vectorized MJX batch per scene.
+
+Every episode (task, initial state, trace) of a scene is a world of one
+batch; tasks are data (``env.task_batch``), so one compiled replanning step
+serves them all. A replanning step is one jitted function: read the frame
+history, let the policy plan an action chunk, run ``execute_steps`` control
+steps (the policy's ``control`` may override each action, as the expert
+does), render what the next plan and the sampled videos need. Python
+iterates it under a tqdm bar and stops when every world is done (done worlds
+freeze in ``env.step``).
+
+Frames. The policy wants ``history`` frames ``stride`` steps apart, ending at
+the current step. Replanning happens every ``E = execute_steps`` steps, so
+only steps that are multiples of ``g = gcd(E, stride)`` can ever be history
+frames: every world is rendered every ``g`` steps into a ring of
+``(history - 1) * stride / g + 1`` frames, pre-filled with the first frame
+(the repeated pre-start frames, flagged False in ``history_mask``). The
+worlds sampled for videos are also rendered every step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import sys
+import time
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from sva_jax.data import loader, traces
+from sva_jax.eval import metrics as eval_metrics
+from sva_jax.eval.config import EvalConfig
+from sva_jax.eval.episodes import Episode, EvalInputError
+from sva_jax.eval.policy import EvalPolicy, PlanInput, as_eval_policy
+from sva_jax.sim import env as env_lib
+from sva_jax.suite import get_suite, scenes
+from sva_jax.suite.task import Task
+
+Array = Any
+
+
+@dataclasses.dataclass
+class EpisodeResult:
+    index: int  # position in the episode list given to evaluate
+    task: str
+    trace_id: str
+    seed: int
+    repeat: int
+    success: bool
+    steps: int  # control steps taken (the episode stops when its goal holds)
+    max_steps: int
+    trace_error: float  # symmetric trace-following error, pixels at the model's resolution
+    path_to_trace: float  # mean distance of the executed path to the trace (straying)
+    trace_to_path: float  # mean distance of the trace to the executed path (coverage)
+    path: np.ndarray  # (steps + 1, 2) executed EE pixels (camera.project of the EE), start included
+    trace: np.ndarray  # (N, 2) steering trace pixels
+
+    def to_json(self) -> dict:
+        return {
+            "index": self.index, "task": self.task, "trace_id": self.trace_id, "seed": self.seed,
+            "repeat": self.repeat, "success": bool(self.success), "steps": int(self.steps),
+            "max_steps": int(self.max_steps), "trace_error": self.trace_error,
+            "path_to_trace": self.path_to_trace, "trace_to_path": self.trace_to_path,
+        }
+
+
+@dataclasses.dataclass
+class EvalResults:
+    policy: str
+    suite: str
+    image_hw: tuple[int, int]
+    control_dt: float  # seconds per control step
+    episodes: list[EpisodeResult]
+    frames: dict[int, np.ndarray]  # episode index -> (steps + 1, H, W, 3) uint8 for the sampled rollouts
+    metrics: dict  # summary (see metrics.summarize); open-loop metrics are added by the CLI
+    timing: dict
+
+
+@functools.lru_cache(maxsize=8)
+def scene_env(tasks: tuple[Task, ...], image_hw: tuple[int, int], shadows: bool = True) -> env_lib.TabletopEnv:
+    """One env per (scene tasks, image size): cached so repeated evaluations reuse its compiled functions."""
+    return env_lib.TabletopEnv(tasks, env_lib.EnvConfig(image_size=tuple(image_hw), render=True, shadows=shadows))
+
+
+@functools.lru_cache(maxsize=8)
+def _start_fn(env: env_lib.TabletopEnv):
+    """Jitted reset_to + first render (shared by every policy evaluated in this env)."""
+
+    @jax.jit
+    def start(qpos, task_batch):
+        state = jax.vmap(env.reset_to)(qpos, task_batch)
+        return state, jax.vmap(env.render)(state.data)
+
+    return start
+
+
+def initial_qpos(env: env_lib.TabletopEnv, episode: Episode, task_id: int) -> np.ndarray:
+    """The episode's starting configuration: its stored state, or ``env.reset``'s sample for its seed."""
+    nq, nv, nu = env.mj_model.nq, env.mj_model.nv, env.mj_model.nu
+    if episode.init_state is not None:
+        flat = np.asarray(episode.init_state, np.float64)
+        if flat.shape == (nq,):
+            return flat.astype(np.float32)
+        if flat.shape == (nq + nv + nu,):
+            return np.asarray(env.split_full_state(flat)[0], np.float32)
+        raise EvalInputError(
+            f"{episode.trace_id or episode.task}: init_state has {flat.size} values; scene "
+            f"{env.scene.name!r} needs qpos ({nq}) or qpos+qvel+ctrl ({nq + nv + nu})"
+        )
+    return np.asarray(env.initial_qpos(jax.random.PRNGKey(episode.seed), env.task_arrays_list[task_id]), np.float32)
+
+
+def _history_layout(window, execute_steps: int) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """(g, ring length, ring positions of the history frames, their offsets in steps before now)."""
+    g = math.gcd(execute_steps, window.stride)
+    per = window.stride // g
+    ring = (window.history - 1) * per + 1
+    positions = np.arange(window.history) * per
+    offsets = (window.history - 1 - np.arange(window.history)) * window.stride
+    return g, ring, positions, offsets
+
+
+def _make_replan(env, policy: EvalPolicy, execute_steps: int, video_worlds: np.ndarray):
+    g, ring, positions, offsets = _history_layout(policy.window, execute_steps)
+    blocks = execute_steps // g
+    has_video = len(video_worlds) > 0
+
+    def replan(loop, trace_img, lang, key):
+        state, ring_frames, carry, t = loop
+        history = ring_frames[:, positions]
+        mask = jnp.broadcast_to((t - offsets) >= 0, history.shape[:2])
+        obs = PlanInput(state=state, history=loader.images_to_float(history), history_mask=mask,
+                        trace=trace_img, lang=lang)
+        carry, chunk = policy.plan(env, carry, obs, key)
+
+        def control_step(c, i):
+            st, pc = c
+            pc, action = policy.control(env, pc, st, chunk[:, i])
+            new = jax.vmap(env.step)(st, action)
+            out = {"ee_pixel": new.obs["ee_pixel"], "active": ~st.done}
+            if has_video:
+                picked = jax.tree.map(lambda x: x[video_worlds], new.data)
+                out["video"] = jax.vmap(env.render)(picked)
+            return (new, pc), out
+
+        def block(c, k):
+            c, rec = jax.lax.scan(control_step, c, k * g + jnp.arange(g))
+            return c, (rec, jax.vmap(env.render)(c[0].data))
+
+        (state, carry), (rec, rendered) = jax.lax.scan(block, (state, carry), jnp.arange(blocks))
+        rec = jax.tree.map(lambda x: x.reshape((execute_steps,) + x.shape[2:]), rec)
+        ring_frames = jnp.concatenate([ring_frames, jnp.swapaxes(rendered, 0, 1)], axis=1)[:, -ring:]
+        out = dict(rec, done=state.done, success=state.success, step=state.step)
+        return (state, ring_frames, carry, t + execute_steps), out
+
+    # The loop carry is consumed by the next call: donate it so a long run reuses its buffers.
+    return jax.jit(replan, donate_argnums=(0,)), ring
+
+
+def _video_worlds(episodes: Sequence[Episode], members: Sequence[int], per_task: int) -> np.ndarray:
+    """World indices (within a scene batch) of the first ``per_task`` episodes of each task."""
+    seen: dict[str, int] = {}
+    picked = []
+    for w, i in enumerate(members):
+        name = episodes[i].task
+        if seen.get(name, 0) < per_task:
+            seen[name] = seen.get(name, 0) + 1
+            picked.append(w)
+    return np.asarray(picked, np.int32)
+
+
+def evaluate(policy_or_bundle, episodes: Sequence[Episode], cfg: EvalConfig = EvalConfig()) -> EvalResults:
+    """Run every episode closed loop (one batch per scene) and score success and trace following.
+
+    ``policy_or_bundle``: a ``PolicyBundle``, an :class:`EvalPolicy` or "expert".
+    ``cfg.suite`` names the tasks' suite (default: the bundle's). Pure
+    computation: nothing is written (see :func:`sva_jax.eval.outputs.write_outputs`).
+    """
+    policy = as_eval_policy(policy_or_bundle, (cfg.image_size, cfg.image_size), cfg.execute_steps)
+    suite = cfg.suite or (policy.bundle.suite if policy.bundle is not None else None)
+    if suite is None:
+        raise EvalInputError("no suite: set EvalConfig.suite (--suite)")
+    if not episodes:
+        raise EvalInputError("no episodes to evaluate")
+    if policy.window.chunk < cfg.execute_steps:
+        raise EvalInputError(f"--execute-steps {cfg.execute_steps} exceeds the policy's action chunk "
+                             f"({policy.window.chunk})")
+    try:
+        suite_tasks = get_suite(suite)
+    except KeyError as err:
+        raise EvalInputError(f"--suite: {err.args[0]}") from None
+    by_name = {t.name: t for t in suite_tasks}
+    for e in episodes:
+        if e.task not in by_name:
+            raise EvalInputError(f"{e.trace_id or 'episode'}: unknown task {e.task!r}; suite {suite!r} has "
+                                 f"{sorted(by_name)}")
+        if tuple(e.image_hw) != policy.image_hw:
+            raise EvalInputError(f"{e.trace_id or e.task}: trace is at {e.image_hw}, the policy sees {policy.image_hw}")
+
+    results: list[EpisodeResult | None] = [None] * len(episodes)
+    frames: dict[int, np.ndarray] = {}
+    timing = {"compile_and_run_s": 0.0, "replans": 0, "worlds": len(episodes)}
+    t0 = time.perf_counter()
+    scene_groups = scenes(suite_tasks)
+    for scene_index, (scene_name, scene_tasks) in enumerate(scene_groups.items()):
+        members = [i for i, e in enumerate(episodes) if by_name[e.task].scene == scene_name]
+        if not members:
+            continue
+        env = scene_env(tuple(scene_tasks), policy.image_hw, cfg.shadows)
+        task_ids = np.array([env.task_index(episodes[i].task) for i in members], np.int32)
+        qpos = np.stack([initial_qpos(env, episodes[i], tid) for i, tid in zip(members, task_ids)])
+        task_batch = env.task_batch(task_ids.tolist())
+        if cfg.max_steps is not None:
+            task_batch = dataclasses.replace(task_batch, max_steps=jnp.minimum(task_batch.max_steps, cfg.max_steps))
+        limits = np.asarray(task_batch.max_steps)
+        video_worlds = _video_worlds(episodes, members, cfg.videos_per_task)
+        replan, ring = _make_replan(env, policy, cfg.execute_steps, video_worlds)
+        h, w = policy.image_hw
+        thickness = policy.window.trace_thickness
+        trace_img = loader.images_to_float(np.stack(
+            [traces.render_uint8(episodes[i].trace, h, w, thickness) for i in members]))
+        lang = jnp.asarray(policy.embed_language([by_name[episodes[i].task].language for i in members]), jnp.float32)
+
+        state, frame0 = _start_fn(env)(jnp.asarray(qpos), task_batch)
+        ring_frames = jnp.broadcast_to(frame0[:, None], (len(members), ring) + frame0.shape[1:])
+        carry = policy.init(env, task_ids)
+        loop = (state, ring_frames, carry, jnp.int32(0))
+        paths = [[p] for p in np.asarray(state.obs["ee_pixel"])]
+        video = {int(v): [np.asarray(frame0[v])] for v in video_worlds}
+        key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), scene_index)
+        num_replans = int(math.ceil(int(limits.max()) / cfg.execute_steps))
+        bar = tqdm(range(num_replans), desc=f"eval {scene_name} ({len(members)} worlds)", unit="replan",
+                   file=sys.stderr, disable=not cfg.progress)
+        out = {"done": np.asarray(state.done), "success": np.asarray(state.success), "step": np.asarray(state.step)}
+        for r in bar:
+            loop, out = replan(loop, trace_img, lang, jax.random.fold_in(key, r))
+            out = jax.device_get(out)
+            active = out["active"]  # (E, B)
+            for b in range(len(members)):
+                steps_taken = active[:, b]
+                if steps_taken.any():
+                    paths[b].extend(out["ee_pixel"][steps_taken, b])
+            for k, v in enumerate(video_worlds):
+                taken = active[:, v]
+                video[int(v)].extend(out["video"][taken, k])
+            timing["replans"] += 1
+            bar.set_postfix(done=f"{int(out['done'].sum())}/{len(members)}", success=int(out["success"].sum()))
+            if out["done"].all():
+                break
+        bar.close()
+        for b, i in enumerate(members):
+            e = episodes[i]
+            results[i] = EpisodeResult(
+                index=i, task=e.task, trace_id=e.trace_id, seed=e.seed, repeat=e.repeat,
+                success=bool(out["success"][b]), steps=int(out["step"][b]), max_steps=int(limits[b]),
+                trace_error=float("nan"), path_to_trace=float("nan"), trace_to_path=float("nan"),
+                path=np.asarray(paths[b], np.float32), trace=np.asarray(e.trace, np.float32),
+            )
+        for v in video_worlds:
+            frames[members[int(v)]] = np.stack(video[int(v)])
+    timing["compile_and_run_s"] = time.perf_counter() - t0
+
+    errors = eval_metrics.trace_errors([r.path for r in results], [r.trace for r in results], cfg.trace_resample)
+    for k, r in enumerate(results):
+        r.trace_error = float(errors["trace_error"][k])
+        r.path_to_trace = float(errors["path_to_trace"][k])
+        r.trace_to_path = float(errors["trace_to_path"][k])
+    env0 = scene_env(tuple(scene_groups[by_name[episodes[0].task].scene]), policy.image_hw, cfg.shadows)
+    control_dt = float(env0.config.physics.timestep * env0.config.physics.substeps)
+    return EvalResults(
+        policy=policy.name, suite=suite, image_hw=policy.image_hw, control_dt=control_dt, episodes=results,
+        frames=frames, metrics=eval_metrics.summarize(results), timing=timing,
+    )

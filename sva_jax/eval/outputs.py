@@ -1,0 +1,226 @@
+"""Evaluation outputs: metrics.json, report.md, mp4 rollouts with the trace drawn over them, an MCAP log.
+
+Everything is written into a temporary folder beside the destination and
+renamed onto it at the end, so a failed run leaves no partial output (and
+an earlier result under the same name stays until the new one is complete).
+
+MCAP topics (sim time, one control step = ``control_dt``):
+  /episode_XXX/camera   foxglove.CompressedImage (JPEG), every ``mcap_every``-th step of a sampled rollout
+  /episode_XXX/trace    foxglove.ImageAnnotations: the steering trace (red, fading like the trace image)
+  /episode_XXX/path     foxglove.ImageAnnotations: the executed EE path up to that frame (cyan)
+  /eval/episodes        JSON, one message per episode (task, success, steps, trace errors)
+  /eval/metrics         JSON, the summary
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import shutil
+import tempfile
+import warnings
+from typing import Any, Iterator
+
+import cv2
+import numpy as np
+
+from sva_jax.data import traces
+from sva_jax.logging.mcap_log import McapLogger
+from sva_jax.sim import camera as camera_lib
+
+PATH_RGB = (0, 255, 255)
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str) -> Iterator[str]:
+    """A temporary folder that becomes ``path`` only if the block finishes (an old ``path`` is replaced)."""
+    path = os.path.abspath(path)
+    parent = os.path.dirname(path)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=parent)
+    try:
+        yield tmp
+        old = None
+        if os.path.exists(path):
+            old = tempfile.mkdtemp(prefix="." + os.path.basename(path) + ".", suffix=".old", dir=parent)
+            os.rmdir(old)
+            os.rename(path, old)
+        os.rename(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if os.path.exists(tmp):
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    return obj
+
+
+def _fade_rgba(points: np.ndarray) -> np.ndarray:
+    """Per-point colours of a trace: red falling 1.0 -> 0.5 with arc length, as in the trace image."""
+    seg = np.hypot(*np.diff(points, axis=0).T) if len(points) > 1 else np.zeros(0)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    s = arc / arc[-1] if arc[-1] > 0 else np.zeros_like(arc)
+    red = traces.FADE_START + (traces.FADE_END - traces.FADE_START) * s
+    return np.stack([red, np.zeros_like(red), np.zeros_like(red), np.ones_like(red)], axis=1)
+
+
+def overlay_frames(frames: np.ndarray, trace: np.ndarray, path: np.ndarray, min_size: int = 256) -> np.ndarray:
+    """Upscaled frames (T, H', W', 3) uint8 with the trace image blended in and the path so far drawn."""
+    h, w = frames.shape[1:3]
+    scale = max(1, int(math.ceil(min_size / min(h, w))))
+    big_hw = (h * scale, w * scale)
+    trace_big = np.asarray(camera_lib.rescale_pixels(trace, (h, w), big_hw), np.float32)
+    path_big = np.asarray(camera_lib.rescale_pixels(path, (h, w), big_hw), np.float32)
+    trace_img = traces.render(trace_big, *big_hw, thickness=max(2, scale))
+    # Opacity follows the trace image's red (1.0 -> 0.5 along the trace), so the start reads stronger.
+    alpha = 0.9 * np.clip(trace_img[..., :1], 0.0, 1.0)
+    red = np.array([255.0, 0.0, 0.0], np.float32)
+    out = []
+    for t, frame in enumerate(frames):
+        big = cv2.resize(frame, (big_hw[1], big_hw[0]), interpolation=cv2.INTER_NEAREST).astype(np.float32)
+        big = np.clip(big * (1.0 - alpha) + alpha * red, 0, 255).astype(np.uint8)
+        upto = path_big[: t + 1]
+        if len(upto) >= 2:
+            pts = np.round(upto * 16).astype(np.int32).reshape(-1, 1, 2)
+            cv2.polylines(big, [pts], False, PATH_RGB, max(1, scale // 2), cv2.LINE_AA, 4)
+        out.append(big)
+    return np.stack(out)
+
+
+def write_video(path: str, frames: np.ndarray, fps: float) -> None:
+    """H.264 mp4 through imageio-ffmpeg (yuv420p, so every player opens it)."""
+    import imageio.v2 as imageio
+
+    with warnings.catch_warnings():
+        # ffmpeg is started with fork+exec (subprocess), which is safe; JAX's fork warning is noise here.
+        warnings.filterwarnings("ignore", message="os.fork\\(\\) was called", category=RuntimeWarning)
+        _write_video(imageio, path, frames, fps)
+
+
+def _write_video(imageio, path: str, frames: np.ndarray, fps: float) -> None:
+    with imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1, ffmpeg_log_level="error",
+                            output_params=["-pix_fmt", "yuv420p"]) as writer:
+        for f in frames:
+            writer.append_data(f)
+
+
+def _video_name(index: int, task: str, success: bool) -> str:
+    return f"{index:03d}_{task}_{'success' if success else 'fail'}.mp4"
+
+
+def write_mcap(path: str, results, config: dict, mcap_every: int) -> None:
+    step_ns = int(round(results.control_dt * 1e9))
+    with McapLogger(path, step_period_ns=step_ns) as log:
+        log.add_metadata("eval", {"policy": results.policy, "suite": results.suite,
+                                  "config": json.dumps(_jsonable(config))})
+        for index, frames in sorted(results.frames.items()):
+            ep = results.episodes[index]
+            prefix = f"/episode_{index:03d}"
+            trace_poly = [(ep.trace, _fade_rgba(ep.trace), 2.0)]
+            for t in sorted(set(range(0, len(frames), mcap_every)) | {len(frames) - 1}):
+                log.log_image(f"{prefix}/camera", frames[t], step=t, frame_id=prefix, format="jpeg")
+                log.log_annotations(f"{prefix}/trace", step=t, polylines=trace_poly)
+                upto = ep.path[: t + 1]
+                if len(upto) < 2:
+                    upto = np.repeat(upto[:1], 2, axis=0)
+                log.log_annotations(f"{prefix}/path", step=t, polylines=[(upto, (0.0, 1.0, 1.0, 1.0), 1.5)])
+        for ep in results.episodes:
+            log.log_json("/eval/episodes", ep.to_json(), step=ep.steps)
+        log.log_json("/eval/metrics", results.metrics, step=max([e.steps for e in results.episodes] + [0]))
+
+
+def format_table(metrics: dict) -> str:
+    """The metrics table printed at the end of a run (plain text, also the core of report.md)."""
+    def row(name: str, s: dict, err: float, steps: str) -> str:
+        count = f"{s['successes']}/{s['trials']}"
+        ci = f"[{s['ci_low']:.2f}, {s['ci_high']:.2f}]"
+        return f"{name:45s} {count:>8s} {ci:>13s} {err:13.2f} {steps:>7s}"
+
+    lines = [f"{'task':45s} {'success':>8s} {'95% CI':>13s} {'trace err px':>13s} {'steps':>7s}"]
+    for name, m in metrics["per_task"].items():
+        lines.append(row(name, m["success"], m["trace_error"], f"{m['mean_steps']:.1f}"))
+    lines.append(row("overall", metrics["success"]["overall"], metrics["trace_error"], ""))
+    ol = metrics.get("open_loop")
+    if ol:
+        lines.append("")
+        lines.append(f"open loop on {ol['windows']} held-out windows: action MSE (normalized) {ol['action_mse']:.4f}")
+        if "psnr_db" in ol:
+            ssim = "n/a" if ol.get("ssim") is None else f"{ol['ssim']:.3f}"
+            lines.append(f"  PSNR {ol['psnr_db']:.2f} dB, SSIM {ssim}")
+            fvd = ol.get("fvd")
+            if fvd:
+                lines.append(f"  {fvd['metric']}: {fvd['value']:.2f}")
+    return "\n".join(lines)
+
+
+def _report_md(results, metrics: dict, header: dict, videos: list[str]) -> str:
+    rows = ["| task | success | 95 % Wilson CI | trace error (px) | path->trace | trace->path | mean steps |",
+            "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, m in metrics["per_task"].items():
+        s = m["success"]
+        rows.append(f"| {name} | {s['successes']}/{s['trials']} ({s['rate'] * 100:.0f} %) | "
+                    f"[{s['ci_low']:.2f}, {s['ci_high']:.2f}] | {m['trace_error']:.2f} | {m['path_to_trace']:.2f} | "
+                    f"{m['trace_to_path']:.2f} | {m['mean_steps']:.1f} |")
+    o = metrics["success"]["overall"]
+    rows.append(f"| **overall** | {o['successes']}/{o['trials']} ({o['rate'] * 100:.0f} %) | "
+                f"[{o['ci_low']:.2f}, {o['ci_high']:.2f}] | {metrics['trace_error']:.2f} | "
+                f"{metrics['path_to_trace']:.2f} | {metrics['trace_to_path']:.2f} | |")
+    lines = [f"# Evaluation: {header['policy']} on {header['trace_set']} traces", ""]
+    lines += [f"- {k}: {v}" for k, v in header.items()]
+    lines += ["", f"Success (mean over tasks {metrics['success']['mean_over_tasks'] * 100:.1f} %) and trace following "
+              f"(pixels at {results.image_hw[1]}x{results.image_hw[0]}; 0.5 x (path->trace + trace->path), both "
+              "curves resampled by arc length):", ""] + rows
+    ol = metrics.get("open_loop")
+    if ol:
+        lines += ["", f"## Open loop ({ol['windows']} held-out windows)", "",
+                  f"- action MSE (normalized to [-1, 1] with the run's action stats): {ol['action_mse']:.4f}"]
+        if "psnr_db" in ol:
+            lines.append(f"- PSNR: {ol['psnr_db']:.2f} dB")
+            lines.append(f"- SSIM: {'n/a (frames smaller than the window)' if ol.get('ssim') is None else format(ol['ssim'], '.4f')}")
+            fvd = ol.get("fvd")
+            lines.append(f"- {fvd['metric']}: {fvd['value']:.3f} ({fvd['num_real']} vs {fvd['num_generated']} clips)"
+                         if fvd else "- FVD: n/a")
+    if videos:
+        lines += ["", "## Videos", ""] + [f"- [{v}](videos/{v})" for v in videos]
+    lines += ["", "Per-episode results are in metrics.json and in eval.mcap (topic /eval/episodes).", ""]
+    return "\n".join(lines)
+
+
+def write_outputs(results, out_dir: str, header: dict, config: dict, mcap_every: int = 2,
+                  video_size: int = 256) -> str:
+    """Write every output of an evaluation into ``out_dir`` atomically; returns the folder."""
+    metrics = results.metrics
+    with atomic_dir(out_dir) as tmp:
+        os.makedirs(os.path.join(tmp, "videos"))
+        videos = []
+        fps = 1.0 / results.control_dt
+        for index, frames in sorted(results.frames.items()):
+            ep = results.episodes[index]
+            name = _video_name(index, ep.task, ep.success)
+            write_video(os.path.join(tmp, "videos", name), overlay_frames(frames, ep.trace, ep.path, video_size), fps)
+            videos.append(name)
+        doc = {"header": header, "metrics": metrics, "episodes": [e.to_json() for e in results.episodes],
+               "videos": videos, "timing": results.timing, "config": config}
+        with open(os.path.join(tmp, "metrics.json"), "w") as f:
+            json.dump(_jsonable(doc), f, indent=1, allow_nan=False)
+        with open(os.path.join(tmp, "report.md"), "w") as f:
+            f.write(_report_md(results, metrics, header, videos))
+        write_mcap(os.path.join(tmp, "eval.mcap"), results, config, mcap_every)
+    return os.path.abspath(out_dir)

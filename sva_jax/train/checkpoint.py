@@ -1,0 +1,200 @@
+"""Run folders and Orbax checkpoints.
+
+Layout of a run folder::
+
+    RUN/config.json                 the TrainConfig that made it (sva_jax.config.to_json)
+    RUN/data.json                   absolute paths of its files, languages
+    RUN/action_stats.json           action normalization (windows.ActionStats)
+    RUN/train.mcap                  losses, throughput, sample images (one file per invocation: train-N.mcap)
+    RUN/{stage}/checkpoints/{step}/ Orbax: state (params, optimizer, step), ema, extra (JSON)
+    RUN/{stage}/done.json           written once the stage's last checkpoint is on disk
+
+``extra`` holds the loader state, the action statistics, the latent scale and
+the config, so a checkpoint alone says how to continue it.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import shutil
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from sva_jax import config as config_lib
+from sva_jax.config import TrainConfig
+
+# Fields that may differ between a run and the invocation that resumes it.
+RESUME_FREE_FIELDS = {"resume", "overwrite", "stage", "run_dir", "max_steps_per_invocation", "time_limit_s",
+                      "log_every", "checkpoint_every", "sample_every", "keep_checkpoints"}
+
+
+class RunFolderError(ValueError):
+    """A run folder that cannot be used as asked (exists, differs, or holds nothing to restore)."""
+
+
+def _write_json(path: str, obj: Any) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2)
+    os.replace(tmp, path)
+
+
+def read_json(path: str) -> Any:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except FileNotFoundError:
+        raise
+    except (OSError, json.JSONDecodeError) as e:
+        raise RunFolderError(f"{path}: cannot be read as JSON ({e})") from e
+
+
+def load_config(run_dir: str) -> TrainConfig:
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        raise RunFolderError(f"{run_dir}: no config.json, so this is not a training run folder")
+    data = read_json(path)
+    if data.get("format") != config_lib.CONFIG_FORMAT:
+        raise RunFolderError(f"{path}: field 'format' is {data.get('format')!r}, expected {config_lib.CONFIG_FORMAT!r}")
+    try:
+        return config_lib.from_json(data["config"], source=path)
+    except (KeyError, TypeError, ValueError) as e:
+        raise RunFolderError(f"{path}: {e}") from e
+
+
+def prepare_run_dir(cfg: TrainConfig) -> str:
+    """Create, reuse (--resume, same config) or wipe (--overwrite) the run folder; refuse anything else."""
+    run_dir = cfg.resolved_run_dir()
+    occupied = os.path.isdir(run_dir) and bool(os.listdir(run_dir))
+    if occupied and cfg.overwrite:
+        if jax.process_index() == 0:
+            shutil.rmtree(run_dir)
+        occupied = False
+    elif occupied and not cfg.resume:
+        raise RunFolderError(
+            f"{run_dir} already holds a run: pass --resume to continue it, --overwrite to start it over, "
+            "or choose another --run-dir"
+        )
+    elif occupied:
+        saved = load_config(run_dir)
+        changed = [f for f in config_lib.diff(saved, cfg) if f.split(".")[0] not in RESUME_FREE_FIELDS]
+        if changed:
+            raise RunFolderError(
+                f"{run_dir}/config.json was written by a different config (fields {', '.join(changed)}); "
+                "resume with the same flags, use another --run-dir, or --overwrite"
+            )
+    elif cfg.resume:
+        raise RunFolderError(f"--resume: {run_dir} holds no run to resume")
+    if jax.process_index() == 0:
+        os.makedirs(run_dir, exist_ok=True)
+        path = os.path.join(run_dir, "config.json")
+        if not os.path.exists(path):
+            _write_json(path, {"format": config_lib.CONFIG_FORMAT, "config": config_lib.to_json(cfg)})
+    return run_dir
+
+
+def latest_run_dir(root: str = "runs") -> str:
+    """The most recently modified training run under ``root`` (a folder with config.json)."""
+    candidates = [os.path.dirname(p) for p in glob.glob(os.path.join(root, "*", "config.json"))]
+    if not candidates:
+        raise FileNotFoundError(f"no training run under {os.path.abspath(root)!r}: train one first "
+                                "(python -m sva_jax.train) or pass --run-dir")
+    return max(candidates, key=lambda d: max(os.path.getmtime(p) for p in glob.glob(os.path.join(d, "**"),
+                                                                                     recursive=True)))
+
+
+def stage_done_path(run_dir: str, stage: str) -> str:
+    return os.path.join(run_dir, stage, "done.json")
+
+
+def stage_done(run_dir: str, stage: str) -> dict | None:
+    path = stage_done_path(run_dir, stage)
+    return read_json(path) if os.path.exists(path) else None
+
+
+def mark_stage_done(run_dir: str, stage: str, info: dict) -> None:
+    if jax.process_index() == 0:
+        _write_json(stage_done_path(run_dir, stage), info)
+
+
+class StageCheckpoints:
+    """Asynchronous Orbax checkpoints of one stage: items ``state``, ``ema`` and ``extra``."""
+
+    def __init__(self, run_dir: str, stage: str, keep: int = 2):
+        self.directory = os.path.abspath(os.path.join(run_dir, stage, "checkpoints"))
+        options = ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=True, create=True)
+        self.manager = ocp.CheckpointManager(self.directory, options=options,
+                                             item_names=("state", "ema", "extra"))
+
+    def latest_step(self) -> int | None:
+        return self.manager.latest_step()
+
+    def save(self, step: int, state: dict, extra: dict) -> None:
+        core = {k: v for k, v in state.items() if k != "ema"}
+        self.manager.save(step, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(core), ema=ocp.args.StandardSave(state["ema"]),
+            extra=ocp.args.JsonSave(extra)))
+
+    def restore(self, step: int, like: dict) -> tuple[dict, dict]:
+        """Restore onto the shapes, dtypes and shardings of ``like`` (a state of the same structure)."""
+        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), like)
+        core = {k: v for k, v in abstract.items() if k != "ema"}
+        out = self.manager.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(core), ema=ocp.args.StandardRestore(abstract["ema"]),
+            extra=ocp.args.JsonRestore()))
+        return {**out["state"], "ema": out["ema"]}, out["extra"]
+
+    def restore_ema(self, step: int | None = None) -> tuple[Any, dict, int]:
+        """EMA parameters (host-default placement) and extra of ``step`` (default: latest)."""
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise RunFolderError(f"{self.directory}: no checkpoint to restore")
+        out = self.manager.restore(step, args=ocp.args.Composite(ema=ocp.args.StandardRestore(),
+                                                                 extra=ocp.args.JsonRestore()))
+        return out["ema"], out["extra"], step
+
+    def wait(self) -> None:
+        self.manager.wait_until_finished()
+
+    def close(self) -> None:
+        self.manager.wait_until_finished()
+        self.manager.close()
+
+
+def final_ema(run_dir: str, stage: str) -> tuple[Any, dict, int]:
+    """EMA parameters of a stage's last checkpoint (the one done.json names, else the latest)."""
+    done = stage_done(run_dir, stage)
+    ckpt = StageCheckpoints(run_dir, stage)
+    try:
+        return ckpt.restore_ema(None if done is None else int(done["step"]))
+    finally:
+        ckpt.close()
+
+
+# ------------------------------------------------------------------------ eval
+def load_bundle(run_dir: str):
+    """The run's policy (EMA weights of its last finetune checkpoint) as a :class:`PolicyBundle`."""
+    from sva_jax.train import policy  # the model-facing half lives next to the programs
+
+    if not os.path.isdir(run_dir):
+        raise RunFolderError(f"run folder {run_dir!r} does not exist")
+    cfg = load_config(run_dir)
+    ckpt_dir = os.path.join(run_dir, "finetune", "checkpoints")
+    if not os.path.isdir(ckpt_dir) or not any(s.isdigit() for s in os.listdir(ckpt_dir)):
+        raise RunFolderError(f"{run_dir}: no finetune checkpoint yet (train with actions first)")
+    return policy.bundle_from_run(run_dir, cfg)
+
+
+def as_numpy(tree: Any) -> Any:
+    return jax.tree.map(np.asarray, tree)
+
+
+__all__ = [
+    "RunFolderError", "StageCheckpoints", "prepare_run_dir", "load_config", "latest_run_dir", "stage_done",
+    "mark_stage_done", "final_ema", "load_bundle",
+]

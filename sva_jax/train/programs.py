@@ -1,0 +1,153 @@
+"""What each (model, stage) trains: parameters, loss, model inputs from loader batches, data sources.
+
+A :class:`Program` is everything the generic loop in :mod:`sva_jax.train.trainer`
+needs to know about one stage, so the loop itself has no model-specific code:
+
+=========  ===========  =============================================  ==========================
+stage      models       loss                                           data
+=========  ===========  =============================================  ==========================
+vae        sva, uva     KL-VAE reconstruction + KL on single frames    every file, train split
+pretrain   sva, uva     video mode only (actionless + robot videos)    every file, as video only
+finetune   sva, uva     one of the five modes per step, uniformly;     robot files with actions,
+                        actionless windows always video                actionless files as video
+finetune   dp, dp_tr    epsilon MSE on the action chunk                robot files only
+=========  ===========  =============================================  ==========================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sva_jax.config import TrainConfig
+from sva_jax.data import windows
+from sva_jax.data.loader import Source
+from sva_jax.models import sva as sva_lib
+from sva_jax.models import vae as vae_lib
+from sva_jax.models.diffusion_policy import DiffusionPolicy
+from sva_jax.models.text import TextEncoder
+from sva_jax.suite import get_suite
+
+Array = Any
+
+
+@dataclasses.dataclass(frozen=True)
+class DataFiles:
+    """The run's HDF5 files, split by role."""
+
+    robot: tuple[str, ...]  # files whose actions train the policy
+    video: tuple[str, ...]  # actionless: tasks marked actionless, plus extra video files
+
+    @property
+    def all(self) -> tuple[str, ...]:
+        return self.robot + self.video
+
+
+def data_files(cfg: TrainConfig) -> DataFiles:
+    d = cfg.data
+    names = [t.name for t in get_suite(d.suite)]
+    unknown = sorted(set(d.actionless_tasks) - set(names))
+    if unknown:
+        raise ValueError(f"data.actionless_tasks: {unknown} not in suite {d.suite!r}; known: {names}")
+    path = lambda n: os.path.join(d.resolved_dir(), f"{n}_demo.hdf5")  # noqa: E731  (generate.task_path's layout)
+    robot = tuple(path(n) for n in names if n not in d.actionless_tasks)
+    video = tuple(path(n) for n in names if n in d.actionless_tasks) + tuple(d.extra_video)
+    return DataFiles(robot, video)
+
+
+def window_spec(cfg: TrainConfig) -> windows.WindowSpec:
+    d = cfg.data
+    return windows.WindowSpec(history=d.history, future=d.future, stride=d.stride, chunk=d.chunk,
+                              trace_mode=d.trace_span, image_hw=(d.image_size, d.image_size))
+
+
+@dataclasses.dataclass(frozen=True)
+class Program:
+    stage: str
+    init: Callable[[Array], Any]  # key -> fresh params
+    loss: Callable[[Any, Any, dict, Array], tuple[Array, dict]]  # (params, frozen, batch, key) -> loss, metrics
+    model_inputs: Callable[[dict], dict]  # loader batch (NumPy) -> the arrays ``loss`` reads
+    sources: tuple[Source, ...]
+    windows_per_batch: int  # loader batch size (VAE: frames come 8 to a window)
+    tokens_per_sample: int  # sequence length, for tokens/s
+
+
+def text_table(cfg: TrainConfig, languages: tuple[str, ...]) -> np.ndarray:
+    """(num_languages, text_dim) instruction vectors, indexed by the loader's ``language_id``."""
+    return TextEncoder(cfg.text)(list(languages)).astype(np.float32)
+
+
+def _sources(paths: tuple[str, ...], actionless: bool | None) -> tuple[Source, ...]:
+    return tuple(Source(p, actionless=True if actionless else None) for p in paths)
+
+
+def build(cfg: TrainConfig, stage: str, files: DataFiles, languages: tuple[str, ...], frozen_meta: dict) -> Program:
+    """The program of ``stage``. ``frozen_meta`` holds what earlier stages measured (``latent_scale``)."""
+    sc = cfg.stage_config(stage)
+    lang = text_table(cfg, languages)
+    if stage == "vae":
+        vcfg = cfg.vae
+        frames_per_window = cfg.data.history + cfg.data.future
+        windows_per_batch = max(1, -(-sc.batch_size // frames_per_window))
+
+        def inputs(batch):
+            frames = np.concatenate([batch["history"], batch["future"]], axis=1)
+            return {"frames": frames.reshape((-1,) + frames.shape[2:])[: sc.batch_size]}
+
+        def loss(params, frozen, batch, key):
+            return vae_lib.loss(params, batch["frames"], key, vcfg)
+
+        return Program(stage, lambda k: vae_lib.init(k, vcfg), loss, inputs, _sources(files.all, True),
+                       windows_per_batch, vcfg.latent_size**2)
+
+    mcfg = cfg.model_config()
+    if cfg.uses_vae:
+        model = sva_lib.SVA(mcfg)
+        scale = float(frozen_meta["latent_scale"])
+        uses_trace = mcfg.trace_mode != "none"
+        video_only = stage == "pretrain"
+
+        def inputs(batch):
+            out = {"history": batch["history"], "future": batch["future"], "actions": batch["actions"],
+                   "has_actions": batch["has_actions"] & (not video_only)}
+            if uses_trace:
+                out["trace"] = batch["trace"]
+            if mcfg.use_lang:
+                out["lang"] = lang[batch["language_id"]]
+            return out
+
+        def loss(params, frozen, batch, key):
+            k_enc, k_mode, k_loss = jax.random.split(key, 3)
+            latents = sva_lib.encode_window_images(frozen["vae"], cfg.vae, scale, batch, k_enc)
+            mode = sva_lib.MODE_VIDEO if video_only else jax.random.randint(k_mode, (), 0, len(sva_lib.MODES))
+            return model.loss(params, latents, k_loss, mode)
+
+        sources = _sources(files.all, True) if video_only else _sources(files.robot, None) + _sources(files.video, True)
+        return Program(stage, model.init, loss, inputs, sources, sc.batch_size, mcfg.seq_len)
+
+    if stage != "finetune":
+        raise ValueError(f"model {cfg.model!r} has no stage {stage!r}")
+    model = DiffusionPolicy(mcfg)
+    n_obs = mcfg.n_obs_steps
+
+    def dp_inputs(batch):
+        out = {"obs": batch["history"][:, -n_obs:], "actions": batch["actions"]}
+        if mcfg.cond_mode == "trace":
+            out["trace"] = batch["trace"]
+        if mcfg.cond_mode == "lang":
+            out["lang"] = lang[batch["language_id"]]
+        return out
+
+    def dp_loss(params, frozen, batch, key):
+        return model.loss(params, batch, key)
+
+    return Program(stage, model.init, dp_loss, dp_inputs, _sources(files.robot, None), sc.batch_size, 1)
+
+
+def jnp_batch(batch: dict) -> dict:
+    return {k: jnp.asarray(v) for k, v in batch.items()}

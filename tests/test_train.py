@@ -1,0 +1,304 @@
+"""Training pipeline: stages, exact resume, run-folder rules, NaN stop, logs, data-parallel equivalence."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from sva_jax import config as config_lib
+from sva_jax.data import hdf5
+from sva_jax.logging import read_mcap, read_scalars
+from sva_jax.suite import get_suite
+from sva_jax.train import checkpoint, programs, trainer
+from sva_jax.train.__main__ import main as train_main
+from sva_jax.train.__main__ import parse
+
+ACTIONLESS_TASK = "turn_on_the_stove"
+
+
+def write_synthetic_suite(folder: str, hw: tuple[int, int] = (16, 16), demos: int = 3) -> None:
+    """Simulator-free stand-ins for the tiny suite's files (same names and schema)."""
+    os.makedirs(folder, exist_ok=True)
+    for i, task in enumerate(get_suite("tiny")):
+        episodes = [hdf5.synthetic_episode(30 + 2 * k, hw, seed=100 * i + k) for k in range(demos)]
+        hdf5.write_episodes(os.path.join(folder, f"{task.name}_demo.hdf5"), episodes,
+                            hdf5.DatasetAttrs(task.language, task.name),
+                            masks={"train": list(range(demos - 1)), "valid": [demos - 1]})
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory) -> str:
+    folder = str(tmp_path_factory.mktemp("data"))
+    write_synthetic_suite(folder)
+    return folder
+
+
+def tiny_config(data_dir: str, run_dir: str, **overrides) -> config_lib.TrainConfig:
+    cfg = config_lib.preset("tiny", run_dir=run_dir, log_every=1, checkpoint_every=3)
+    stage = config_lib.StageConfig(steps=2, batch_size=4, lr=1e-3, warmup_steps=1)
+    cfg = dataclasses.replace(
+        cfg,
+        data=dataclasses.replace(cfg.data, data_dir=data_dir, actionless_tasks=(ACTIONLESS_TASK,)),
+        vae_stage=stage, pretrain=stage, finetune=dataclasses.replace(stage, steps=6),
+    )
+    return dataclasses.replace(cfg, **overrides)
+
+
+@pytest.fixture(scope="module")
+def full_run(data_dir, tmp_path_factory) -> tuple[config_lib.TrainConfig, dict]:
+    """One uninterrupted run of all three stages, shared by the tests below."""
+    cfg = tiny_config(data_dir, str(tmp_path_factory.mktemp("runs") / "full"))
+    return cfg, trainer.train(cfg, progress=False)
+
+
+def _final(run_dir: str, stage: str = "finetune"):
+    ckpt = checkpoint.StageCheckpoints(run_dir, stage)
+    try:
+        step = ckpt.latest_step()
+        out = ckpt.manager.restore(step, args=checkpoint.ocp.args.Composite(
+            state=checkpoint.ocp.args.StandardRestore(), ema=checkpoint.ocp.args.StandardRestore(),
+            extra=checkpoint.ocp.args.JsonRestore()))
+        return step, out["state"], out["ema"], out["extra"]
+    finally:
+        ckpt.close()
+
+
+def test_all_stages_run_and_record(full_run):
+    cfg, results = full_run
+    assert [s for s in results] == ["vae", "pretrain", "finetune"]
+    run_dir = cfg.run_dir
+    for stage in ("vae", "pretrain", "finetune"):
+        done = checkpoint.stage_done(run_dir, stage)
+        assert done is not None and done["step"] == cfg.stage_config(stage).steps
+    assert results["vae"]["meta"]["latent_scale"] > 0
+    assert np.isfinite(results["finetune"]["metrics"]["valid_action_mse"])
+    assert os.path.exists(os.path.join(run_dir, "action_stats.json"))
+    step, state, ema, extra = _final(run_dir)
+    assert step == 6 and int(state["step"]) == 6
+    assert extra["loader"]["position"] > 0 and extra["meta"]["latent_scale"] == results["vae"]["meta"]["latent_scale"]
+    # EMA differs from the raw weights once training moved them.
+    diffs = jax.tree.leaves(jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
+                                         state["params"], ema))
+    assert max(diffs) > 0
+
+
+def test_mcap_log_has_losses_and_samples(full_run):
+    cfg, _ = full_run
+    path = os.path.join(cfg.run_dir, "train.mcap")
+    scalars = read_scalars(path, "train/finetune")
+    assert list(scalars["step"]) == [1, 2, 3, 4, 5, 6]
+    assert np.isfinite(scalars["loss"]).all() and (scalars["samples_per_s"] > 0).all()
+    assert {"video_loss", "action_loss", "grad_norm", "lr", "tokens_per_s"} <= set(scalars)
+    topics = {topic for topic, _, _ in read_mcap(path)}
+    assert {"samples/vae", "samples/finetune", "stage/finetune"} <= topics
+
+
+def test_resume_equals_uninterrupted(full_run, tmp_path):
+    """Finetune stopped after 3 of 6 steps and resumed ends bit-identical to the uninterrupted run."""
+    cfg_full, _ = full_run
+    run_dir = str(tmp_path / "resumed")
+    os.makedirs(run_dir)
+    for name in ("config.json", "action_stats.json", "data.json", "vae", "pretrain"):  # stages before finetune
+        src = os.path.join(cfg_full.run_dir, name)
+        (shutil.copytree if os.path.isdir(src) else shutil.copy)(src, os.path.join(run_dir, name))
+    cfg = dataclasses.replace(cfg_full, run_dir=run_dir, resume=True, max_steps_per_invocation=3)
+    first = trainer.train(cfg, progress=False)
+    assert "stopped_early" in first and "finetune" not in first
+    assert checkpoint.stage_done(run_dir, "finetune") is None
+    assert checkpoint.StageCheckpoints(run_dir, "finetune").latest_step() == 3
+    second = trainer.train(dataclasses.replace(cfg, max_steps_per_invocation=0), progress=False)
+    assert second["finetune"]["step"] == 6
+    _, state_a, ema_a, extra_a = _final(cfg_full.run_dir)
+    _, state_b, ema_b, extra_b = _final(run_dir)
+    for a, b in zip(jax.tree.leaves((state_a, ema_a)), jax.tree.leaves((state_b, ema_b))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert extra_a["loader"] == extra_b["loader"]
+
+
+def test_run_folder_rules(full_run):
+    cfg, _ = full_run
+    with pytest.raises(checkpoint.RunFolderError, match="--resume"):
+        checkpoint.prepare_run_dir(cfg)
+    changed = dataclasses.replace(cfg, resume=True, finetune=dataclasses.replace(cfg.finetune, lr=5e-4))
+    with pytest.raises(checkpoint.RunFolderError, match="finetune.lr"):
+        checkpoint.prepare_run_dir(changed)
+    # Same config with --resume: every stage is done, nothing retrains.
+    again = trainer.train(dataclasses.replace(cfg, resume=True), progress=False)
+    assert again["finetune"]["step"] == 6
+    with pytest.raises(checkpoint.RunFolderError, match="no run to resume"):
+        checkpoint.prepare_run_dir(dataclasses.replace(cfg, run_dir=cfg.run_dir + "-absent", resume=True))
+
+
+def test_cli_refuses_occupied_folder_with_exit_2(full_run, capsys):
+    cfg, _ = full_run
+    code = train_main(["--preset", "tiny", "--run-dir", cfg.run_dir, "--data.data-dir", cfg.data.data_dir])
+    assert code == 2
+    assert "already holds a run" in capsys.readouterr().err
+
+
+def test_cli_parses_presets_and_aliases():
+    cfg = parse(["--preset", "gpu", "--model", "uva", "--trace-span", "fixed", "--optim.grad-clip", "0.5"])
+    assert cfg.preset == "gpu" and cfg.bf16 and cfg.trace_mode == "none"
+    assert cfg.data.trace_span == "fixed" and cfg.optim.grad_clip == 0.5
+    assert cfg.resolved_run_dir() == "runs/gpu-uva-fixed"
+    assert cfg.model_config().use_lang and cfg.model_config().compute_dtype == "bfloat16"
+    assert parse([]).preset == "demo"
+    for name in config_lib.PRESETS:
+        config_lib.preset(name).check()
+
+
+def test_config_json_round_trip():
+    cfg = parse(["--preset", "tiny", "--data.actionless-tasks", "a", "b", "--model", "dp_tr"])
+    back = config_lib.from_json(config_lib.to_json(cfg))
+    assert back == cfg and config_lib.diff(cfg, back) == []
+    with pytest.raises(ValueError, match="unknown field"):
+        config_lib.from_json({**config_lib.to_json(cfg), "bogus": 1}, source="x.json")
+
+
+def test_nan_loss_stops_with_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
+    cfg = tiny_config(data_dir, str(tmp_path / "nan"), stage="vae",
+                      vae_stage=config_lib.StageConfig(steps=8, batch_size=4, lr=1e-3, warmup_steps=1))
+    real_build = programs.build
+
+    def poisoned_build(*args, **kwargs):
+        program = real_build(*args, **kwargs)
+        calls = {"n": 0}
+
+        def inputs(batch):
+            out = program.model_inputs(batch)
+            calls["n"] += 1
+            if calls["n"] > 4:  # batch of step 5 onwards
+                out["frames"] = np.full_like(out["frames"], np.nan)
+            return out
+
+        return dataclasses.replace(program, model_inputs=inputs)
+
+    monkeypatch.setattr(programs, "build", poisoned_build)
+    with pytest.raises(trainer.NonFiniteLoss, match="last good checkpoint: step 3"):
+        trainer.train(cfg, progress=False)
+    assert checkpoint.stage_done(cfg.run_dir, "vae") is None
+    step, state, ema, _ = _final(cfg.run_dir, "vae")
+    assert step == 3 and int(state["step"]) == 3
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves((state, ema)))
+
+
+def test_bundle_acts_in_environment_units(full_run):
+    cfg, _ = full_run
+    bundle = checkpoint.load_bundle(cfg.run_dir)
+    assert bundle.model == "sva" and bundle.uses_trace and bundle.step == 6
+    h, w = bundle.image_hw
+    b, hist = 2, bundle.window.history
+    rng = np.random.default_rng(0)
+    history = rng.uniform(-1, 1, (b, hist, h, w, 3)).astype(np.float32)
+    trace = rng.uniform(-1, 1, (b, h, w, 3)).astype(np.float32)
+    lang = bundle.embed_language(["put the cube in the basket"] * b)
+    actions = jax.jit(bundle.act)(history, np.ones((b, hist), bool), trace, lang, jax.random.PRNGKey(0))
+    assert actions.shape == (b, bundle.window.chunk, 7) and np.isfinite(np.asarray(actions)).all()
+    lo, hi = bundle.action_stats.minimum, bundle.action_stats.maximum  # clip_sample keeps [-1, 1] -> [min, max]
+    assert (np.asarray(actions) >= lo - 1e-4).all() and (np.asarray(actions) <= hi + 1e-4).all()
+    future, _ = jax.jit(bundle.predict_video)(history, np.ones((b, hist), bool), trace, lang, jax.random.PRNGKey(1))
+    assert future.shape == (b, bundle.window.future, h, w, 3)
+    with pytest.raises(checkpoint.RunFolderError, match="does not exist"):
+        checkpoint.load_bundle(cfg.run_dir + "-missing")
+
+
+def test_trained_sva_runs_through_the_eval_harness(full_run, tmp_path):
+    """A few-step SVA, loaded from its run folder, steers rollouts of the MJX batch end to end."""
+    from sva_jax.eval.cli import run as run_eval
+    from sva_jax.eval.config import EvalConfig
+
+    cfg, _ = full_run
+    tasks = ("put_the_cube_in_the_basket", "open_the_drawer_of_the_cabinet")
+    ecfg = EvalConfig(traces="human", run_dir=cfg.run_dir, tasks=tasks, traces_per_task=1, max_steps=16,
+                      execute_steps=4, out=str(tmp_path / "eval"), progress=False, shadows=False,
+                      videos_per_task=1, video_size=32)
+    results, out = run_eval(ecfg)
+    metrics = results.metrics
+    assert sorted(metrics["per_task"]) == sorted(tasks) and metrics["episodes"] == 2
+    for name in ("metrics.json", "report.md", "eval.mcap"):
+        assert os.path.exists(os.path.join(out, name)), name
+    with open(os.path.join(out, "metrics.json")) as f:
+        saved = json.load(f)
+    assert saved["header"]["model"] == "sva" and saved["header"]["checkpoint_step"] == 6
+    assert all(np.isfinite(e["trace_error"]) for e in saved["episodes"])
+
+
+DATA_PARALLEL_SCRIPT = textwrap.dedent(
+    """
+    import dataclasses, json, sys
+    import jax, jax.numpy as jnp, numpy as np
+    sys.path.insert(0, {tests!r})
+    from test_train import tiny_config
+    from sva_jax.data.loader import Loader
+    from sva_jax.train import optim, programs, sharding, trainer
+
+    assert len(jax.devices()) == 4, jax.devices()
+    out = {{}}
+    for model in ("sva",):
+        cfg = tiny_config({data!r}, "unused", model=model)
+        files = programs.data_files(cfg)
+        stats, languages = trainer.dataset_facts(cfg, files, {tmp!r})
+        meta = {{"latent_scale": 1.0}}
+        program = programs.build(cfg, "finetune", files, languages, meta)
+        frozen = {{"vae": __import__("sva_jax.models.vae", fromlist=["x"]).init(jax.random.PRNGKey(1), cfg.vae)}} \\
+            if cfg.uses_vae else {{}}
+        with Loader(program.sources, programs.window_spec(cfg), batch_size=4, seed=0, action_stats=stats,
+                    prefetch=0) as loader:
+            batch = program.model_inputs(loader.batch_at({{"epoch": 0, "position": 0}}))
+        sc = cfg.finetune
+        tx, lr = optim.optimizer(sc, cfg.optim), optim.schedule(sc, cfg.optim)
+        step = trainer.make_train_step(program.loss, tx, lr, cfg.optim, jax.random.PRNGKey(3))
+        params = program.init(jax.random.PRNGKey(0))
+        results = {{}}
+        for name, devices, fsdp in (("one", jax.devices()[:1], False), ("dp4", jax.devices(), False),
+                                    ("fsdp4", jax.devices(), True)):
+            sharding.FSDP_MIN_SIZE = 0  # tiny weights: shard everything that divides
+            mesh = sharding.make_mesh(devices)
+            state = trainer.init_state(params, tx)
+            sh = sharding.state_sharding(state, mesh, fsdp)
+            fsh = sharding.state_sharding(frozen, mesh, False)
+            fn = jax.jit(step, in_shardings=(sh, fsh, sharding.batch_sharding(mesh)),
+                         out_shardings=(sh, sharding.replicated(mesh)))
+            st, m = fn(jax.device_put(state, sh), jax.device_put(frozen, fsh), sharding.global_batch(batch, mesh))
+            st, m = fn(st, jax.device_put(frozen, fsh), sharding.global_batch(batch, mesh))
+            if fsdp:
+                specs = {{str(x.sharding.spec) for x in jax.tree.leaves(st["params"])}}
+                assert any("data" in s for s in specs), specs
+            results[name] = (jax.device_get(st["params"]), float(m["loss"]), float(m["grad_norm"]))
+        ref = jax.tree.leaves(results["one"][0])
+        out[model] = {{}}
+        for name in ("dp4", "fsdp4"):
+            err = max(float(np.abs(a - b).max()) for a, b in zip(ref, jax.tree.leaves(results[name][0])))
+            out[model][name] = {{"max_param_diff": err, "loss": results[name][1], "loss_one": results["one"][1],
+                                 "grad_norm": results[name][2], "grad_norm_one": results["one"][2],
+                                 "lr": float(sc.lr)}}
+    print("RESULT " + json.dumps(out))
+    """
+)
+
+
+def test_data_parallel_step_equals_single_device(data_dir, tmp_path):
+    script = DATA_PARALLEL_SCRIPT.format(tests=os.path.dirname(__file__), data=data_dir, tmp=str(tmp_path))
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS="--xla_cpu_use_fusion_emitters=false --xla_force_host_platform_device_count=4")
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))
+    result = json.loads(line[len("RESULT "):])
+    for model, runs in result.items():
+        for name, r in runs.items():
+            # Same batch, same key: loss and gradient agree to float32 reduction-order noise. Adam divides by
+            # sqrt(v), which magnifies that noise for near-zero gradients, so parameters are compared against
+            # the step size: a missing all-reduce (each device stepping on its own quarter) moves them by ~lr.
+            assert abs(r["loss"] - r["loss_one"]) < 1e-5 * max(1.0, abs(r["loss_one"])), (model, name, r)
+            assert abs(r["grad_norm"] - r["grad_norm_one"]) < 1e-4 * r["grad_norm_one"], (model, name, r)
+            assert r["max_param_diff"] < 0.1 * r["lr"], (model, name, r)
