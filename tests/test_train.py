@@ -85,6 +85,7 @@ def test_all_stages_run_and_record(full_run):
     step, state, ema, extra = _final(run_dir)
     assert step == 6 and int(state["step"]) == 6
     assert extra["loader"]["position"] > 0 and extra["meta"]["latent_scale"] == results["vae"]["meta"]["latent_scale"]
+    assert config_lib.from_json(extra["config"]) == cfg  # a checkpoint alone says what made it
     # EMA differs from the raw weights once training moved them.
     diffs = jax.tree.leaves(jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
                                          state["params"], ema))

@@ -278,9 +278,11 @@ def run_stage(ctx: StageContext, stage: str) -> dict:
         flops = step_flops(lowered)
         peak = peak_flops(jax.devices()[0], cfg.bf16)
 
+        config_json = config_lib.to_json(cfg)
+
         def extra_of(step: int) -> dict:
             return {"stage": stage, "step": step, "loader": loader.get_state(), "meta": meta,
-                    "action_stats": ctx.stats.to_json(), "model": cfg.model}
+                    "action_stats": ctx.stats.to_json(), "model": cfg.model, "config": config_json}
 
         bar = tqdm(total=sc.steps, initial=start, desc=stage, unit="step", file=sys.stderr,
                    disable=not ctx.progress or jax.process_index() != 0)
