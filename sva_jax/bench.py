@@ -170,6 +170,7 @@ def _median_latency(fn, args, repeats: int) -> float:
 
 def bench_models(b: ModelBench) -> dict:
     from sva_jax import config as config_lib
+    from sva_jax.models import vae as vae_lib
     from sva_jax.train import optim, programs, trainer
     from sva_jax.train import policy as policy_lib
 
@@ -187,7 +188,7 @@ def bench_models(b: ModelBench) -> dict:
     key = jax.random.PRNGKey(b.seed)
     meta = {"latent_scale": 1.0}
     program = programs.build(cfg, "finetune", programs.DataFiles((), ()), ("a task",), meta)
-    frozen = {"vae": __import__("sva_jax.models.vae", fromlist=["init"]).init(key, cfg.vae)} if cfg.uses_vae else {}
+    frozen = {"vae": vae_lib.init(key, cfg.vae)} if cfg.uses_vae else {}
     n, hw = sc.batch_size, (d.image_size, d.image_size, 3)
     rng = np.random.default_rng(b.seed)
     fake = {
@@ -266,6 +267,7 @@ class VAEBench:
 
 def bench_vae(b: VAEBench) -> dict:
     from sva_jax import config as config_lib
+    from sva_jax.data.windows import ActionStats
     from sva_jax.train import checkpoint, programs, trainer
 
     cfg = config_lib.preset(b.preset, stage="vae", run_dir=b.run_dir, overwrite=True, time_limit_s=60 * b.minutes)
@@ -276,7 +278,7 @@ def bench_vae(b: VAEBench) -> dict:
     wall = time.perf_counter() - t
     ema, extra, step = checkpoint.final_ema(cfg.resolved_run_dir(), "vae")
     files = programs.data_files(cfg)
-    stats = __import__("sva_jax.data.windows", fromlist=["ActionStats"]).ActionStats.from_json(extra["action_stats"])
+    stats = ActionStats.from_json(extra["action_stats"])
     spec = programs.window_spec(cfg)
     vb = trainer.valid_batch(cfg, files.all, spec, stats, 32, actionless=True)  # held-out demos only
     frames = np.concatenate([vb["history"], vb["future"]], axis=1)

@@ -101,11 +101,10 @@ def bundle_from_run(run_dir: str, cfg: TrainConfig) -> PolicyBundle:
             future, actions = predict_video(history, trace, lang, key)
             return future, stats.unnormalize(actions)
 
-    data_dir = os.path.dirname(programs.data_files(cfg).robot[0]) if programs.data_files(cfg).robot else ""
-    data_json = os.path.join(run_dir, "data.json")
-    if os.path.exists(data_json):
-        robot = ckpt_lib.read_json(data_json).get("robot") or []
-        data_dir = os.path.dirname(robot[0]) if robot else data_dir
+    data_json = os.path.join(run_dir, "data.json")  # absolute paths, written when training started
+    robot = ckpt_lib.read_json(data_json).get("robot") if os.path.exists(data_json) else None
+    robot = robot or programs.data_files(cfg).robot
+    data_dir = os.path.dirname(robot[0]) if robot else ""
     name = cfg.model + (f"-{mcfg.trace_mode}" if cfg.model == "sva" else "")
     if cfg.data.trace_span == "fixed":
         name += "-fixed"

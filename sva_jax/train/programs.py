@@ -21,7 +21,6 @@ import os
 from typing import Any, Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from sva_jax.config import TrainConfig
@@ -148,6 +147,3 @@ def build(cfg: TrainConfig, stage: str, files: DataFiles, languages: tuple[str, 
 
     return Program(stage, model.init, dp_loss, dp_inputs, _sources(files.robot, None), sc.batch_size, 1)
 
-
-def jnp_batch(batch: dict) -> dict:
-    return {k: jnp.asarray(v) for k, v in batch.items()}
