@@ -18,7 +18,6 @@ Numbers are printed and written as JSON.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import platform
 import sys
@@ -55,10 +54,10 @@ def _write_json(path: str | None, results: dict) -> None:
     """Atomically (re)write the results so far: a run cut short still leaves what it measured."""
     if not path:
         return
+    from sva_jax.train.checkpoint import write_json
+
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path + ".tmp", "w") as f:
-        json.dump(results, f, indent=2)
-    os.replace(path + ".tmp", path)
+    write_json(path, results)
 
 
 def bench_sim(cfg: SimBench) -> dict:

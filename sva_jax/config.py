@@ -45,7 +45,7 @@ class DataConfig:
     valid: int = 5  # of which held out (mask/valid) for evaluation
     image_size: int = 128  # frames and trace images, square
     max_episode_steps: int | None = None  # cap on generated episode length (None: each task's limit)
-    actionless_tasks: tuple[str, ...] = ()  # tasks whose training split is used as video only (LIBERO-90's role)
+    actionless_tasks: tuple[str, ...] = ()  # tasks (or whole suites, e.g. libero90) used as video only (LIBERO-90's role)
     extra_video: tuple[str, ...] = ()  # more HDF5 files used as actionless video (e.g. another embodiment)
     history: int = 4  # h' frames
     future: int = 4  # h frames
@@ -253,7 +253,8 @@ def _paper() -> TrainConfig:
         log_every=100,
         checkpoint_every=5000,
         sample_every=10000,
-        data=DataConfig(num_workers=16, prefetch=16),
+        # The paper's data: LIBERO-10 with actions, LIBERO-90 as actionless video (45 + 5 held-out demos each).
+        data=DataConfig(suite="libero", actionless_tasks=("libero90",), num_workers=16, prefetch=16),
         sva=SVAConfig(transformer=TransformerConfig(width=768, encoder_depth=12, decoder_depth=12, num_heads=12)),
         vae_stage=StageConfig(steps=50_000, batch_size=128, lr=2e-4, warmup_steps=1000),
         pretrain=StageConfig(steps=100_000, batch_size=256, lr=1e-4, warmup_steps=1000),

@@ -5,6 +5,7 @@ both at 32x32 with six worlds, so they share the env and its reset + render.
 """
 
 import json
+import sys
 import os
 
 import cv2
@@ -208,6 +209,16 @@ def test_expert_held_out_needs_a_data_folder(tmp_path):
     assert os.listdir(tmp_path) == []
 
 
+def test_missing_video_writer_fails_before_any_rollout(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # import now raises ImportError
+    cfg = EvalConfig(policy="expert", suite="tiny", traces="human", out=str(tmp_path / "o"), progress=False)
+    with pytest.raises(RuntimeError, match="--videos-per-task 0"):
+        cli.run(cfg)
+    assert os.listdir(tmp_path) == []
+    with pytest.raises(ValueError, match="videos_per_task"):
+        EvalConfig(videos_per_task=-1)
+
+
 # ----------------------------------------------------------------------------- (4) a run with a stand-in bundle
 
 DATA_HW = (64, 64)
@@ -300,6 +311,11 @@ def test_held_out_run_writes_every_output(bundle_run):
     assert len(doc["episodes"]) == len(TASKS) and doc["header"]["trace_set"] == "held_out"
     report = open(os.path.join(out, "report.md")).read()
     assert "**overall**" in report and FVD_SURROGATE_NAME in report
+    timing = doc["timing"]  # compile timed apart from the rollouts; every executed step counted
+    assert timing["compile_s"] > 0 and timing["run_s"] > 0 and timing["worlds"] == len(TASKS)
+    assert timing["control_steps"] == len(TASKS) * LIMIT
+    assert timing["episodes_per_s"] == pytest.approx(len(TASKS) / timing["run_s"])
+    assert "after" in report and "episodes/s" in report
     assert len(doc["videos"]) == len(TASKS)
     frames = imageio.mimread(os.path.join(out, "videos", doc["videos"][0]))
     assert len(frames) == LIMIT + 1 and frames[0].shape[0] >= 256

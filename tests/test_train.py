@@ -165,6 +165,19 @@ def test_config_json_round_trip():
         config_lib.from_json({**config_lib.to_json(cfg), "bogus": 1}, source="x.json")
 
 
+def test_paper_preset_uses_libero10_actions_and_libero90_video():
+    cfg = config_lib.preset("paper")
+    files = programs.data_files(cfg)
+    base = lambda paths: {os.path.basename(p).removesuffix("_demo.hdf5") for p in paths}  # noqa: E731
+    assert base(files.robot) == {t.name for t in get_suite("libero10")}
+    assert base(files.video) == {t.name for t in get_suite("libero90")}
+    everything = dataclasses.replace(cfg.data, actionless_tasks=("libero10", "libero90"))
+    with pytest.raises(ValueError, match="finetune stage needs tasks with actions"):
+        programs.data_files(dataclasses.replace(cfg, data=everything))
+    with pytest.raises(ValueError, match="not in suite 'tiny'"):
+        programs.data_files(dataclasses.replace(cfg, data=dataclasses.replace(everything, suite="tiny")))
+
+
 def test_nan_loss_stops_with_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
     cfg = tiny_config(data_dir, str(tmp_path / "nan"), stage="vae",
                       vae_stage=config_lib.StageConfig(steps=8, batch_size=4, lr=1e-3, warmup_steps=1))
@@ -240,6 +253,7 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent(
     sys.path.insert(0, {tests!r})
     from test_train import tiny_config
     from sva_jax.data.loader import Loader
+    from sva_jax.models import vae
     from sva_jax.train import optim, programs, sharding, trainer
 
     assert len(jax.devices()) == 4, jax.devices()
@@ -250,8 +264,7 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent(
         stats, languages = trainer.dataset_facts(cfg, files, {tmp!r})
         meta = {{"latent_scale": 1.0}}
         program = programs.build(cfg, "finetune", files, languages, meta)
-        frozen = {{"vae": __import__("sva_jax.models.vae", fromlist=["x"]).init(jax.random.PRNGKey(1), cfg.vae)}} \\
-            if cfg.uses_vae else {{}}
+        frozen = {{"vae": vae.init(jax.random.PRNGKey(1), cfg.vae)}} if cfg.uses_vae else {{}}
         with Loader(program.sources, programs.window_spec(cfg), batch_size=4, seed=0, action_stats=stats,
                     prefetch=0) as loader:
             batch = program.model_inputs(loader.batch_at({{"epoch": 0, "position": 0}}))

@@ -141,6 +141,8 @@ def run(cfg: EvalConfig, policy=None) -> tuple[EvalResults, str]:
     if suite is None:
         raise EvalInputError("--policy expert needs --suite (e.g. --suite tiny)")
     data_dir = cfg.data_dir or (bundle.data_dir if bundle is not None else None)
+    if cfg.videos_per_task > 0:
+        outputs.require_video_writer()
     if cfg.i3d_weights is not None and not os.path.isfile(cfg.i3d_weights):
         raise EvalInputError(f"{cfg.i3d_weights}: no such I3D weights file (--i3d-weights)")
     name = episodes_lib.trace_set_name(cfg.traces)
@@ -192,4 +194,5 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
     print(outputs.format_table(results.metrics))
+    print(outputs.format_timing(results.timing))
     print(f"\noutputs: {out}")

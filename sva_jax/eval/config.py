@@ -24,7 +24,7 @@ class EvalConfig:
     max_steps: int | None = None  # cap on every task's step limit (default: the task's own max_steps)
     image_size: int = 128  # --policy expert only: render size (a trained policy fixes its own)
     seed: int = 0  # policy sampling key and window sampling
-    videos_per_task: int = 1  # rollouts per task saved as mp4 (and camera frames in the MCAP)
+    videos_per_task: int = 1  # rollouts per task saved as mp4 (and camera frames in the MCAP); 0: none
     video_size: int = 256  # mp4 frames are upscaled (nearest) to at least this many pixels on the short side
     mcap_every: int = 2  # log every k-th control step's camera frame of the sampled rollouts
     trace_resample: int = 64  # trace error: query points spaced by arc length along each curve
@@ -42,6 +42,8 @@ class EvalConfig:
             raise ValueError(f"seeds must be >= 1, got {self.seeds}")
         if self.traces_per_task is not None and self.traces_per_task < 1:
             raise ValueError(f"traces_per_task must be >= 1, got {self.traces_per_task}")
+        if self.videos_per_task < 0:
+            raise ValueError(f"videos_per_task must be >= 0, got {self.videos_per_task}")
         if self.max_steps is not None and self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         if min(self.mcap_every, self.trace_resample, self.windows, self.window_batch, self.image_size) < 1:

@@ -162,6 +162,13 @@ def _make_replan(env, policy: EvalPolicy, execute_steps: int, video_worlds: np.n
     return jax.jit(replan, donate_argnums=(0,)), ring
 
 
+def _compile(fn, *args):
+    """Ahead-of-time compile of a jitted ``fn`` for ``args``: (executable, seconds)."""
+    t = time.perf_counter()
+    executable = fn.lower(*args).compile()
+    return executable, time.perf_counter() - t
+
+
 def _video_worlds(episodes: Sequence[Episode], members: Sequence[int], per_task: int) -> np.ndarray:
     """World indices (within a scene batch) of the first ``per_task`` episodes of each task."""
     seen: dict[str, int] = {}
@@ -204,7 +211,9 @@ def evaluate(policy_or_bundle, episodes: Sequence[Episode], cfg: EvalConfig = Ev
 
     results: list[EpisodeResult | None] = [None] * len(episodes)
     frames: dict[int, np.ndarray] = {}
-    timing = {"compile_and_run_s": 0.0, "replans": 0, "worlds": len(episodes)}
+    # Compilation is done ahead of time (lower + compile) and timed apart, so run_s is the rollout wall time
+    # a user sees once the programs exist (host work and device-to-host copies included).
+    timing = {"compile_s": 0.0, "run_s": 0.0, "replans": 0, "worlds": len(episodes)}
     t0 = time.perf_counter()
     scene_groups = scenes(suite_tasks)
     for scene_index, (scene_name, scene_tasks) in enumerate(scene_groups.items()):
@@ -226,13 +235,17 @@ def evaluate(policy_or_bundle, episodes: Sequence[Episode], cfg: EvalConfig = Ev
             [traces.render_uint8(episodes[i].trace, h, w, thickness) for i in members]))
         lang = jnp.asarray(policy.embed_language([by_name[episodes[i].task].language for i in members]), jnp.float32)
 
-        state, frame0 = _start_fn(env)(jnp.asarray(qpos), task_batch)
+        start, compile_s = _compile(_start_fn(env), jnp.asarray(qpos), task_batch)
+        timing["compile_s"] += compile_s
+        state, frame0 = start(jnp.asarray(qpos), task_batch)
         ring_frames = jnp.broadcast_to(frame0[:, None], (len(members), ring) + frame0.shape[1:])
         carry = policy.init(env, task_ids)
         loop = (state, ring_frames, carry, jnp.int32(0))
         paths = [[p] for p in np.asarray(state.obs["ee_pixel"])]
         video = {int(v): [np.asarray(frame0[v])] for v in video_worlds}
         key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), scene_index)
+        replan, compile_s = _compile(replan, loop, trace_img, lang, key)
+        timing["compile_s"] += compile_s
         num_replans = int(math.ceil(int(limits.max()) / cfg.execute_steps))
         bar = tqdm(range(num_replans), desc=f"eval {scene_name} ({len(members)} worlds)", unit="replan",
                    file=sys.stderr, disable=not cfg.progress)
@@ -263,7 +276,9 @@ def evaluate(policy_or_bundle, episodes: Sequence[Episode], cfg: EvalConfig = Ev
             )
         for v in video_worlds:
             frames[members[int(v)]] = np.stack(video[int(v)])
-    timing["compile_and_run_s"] = time.perf_counter() - t0
+    timing["run_s"] = time.perf_counter() - t0 - timing["compile_s"]
+    timing["control_steps"] = int(sum(r.steps for r in results))
+    timing["episodes_per_s"] = len(results) / max(timing["run_s"], 1e-9)
 
     errors = eval_metrics.trace_errors([r.path for r in results], [r.trace for r in results], cfg.trace_resample)
     for k, r in enumerate(results):

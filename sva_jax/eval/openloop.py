@@ -15,7 +15,6 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from sva_jax import metrics as metrics_lib

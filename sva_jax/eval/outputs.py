@@ -104,6 +104,15 @@ def overlay_frames(frames: np.ndarray, trace: np.ndarray, path: np.ndarray, min_
     return np.stack(out)
 
 
+def require_video_writer() -> None:
+    """Fail before any rollout, not after, when mp4 writing cannot work (imageio-ffmpeg missing)."""
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        raise RuntimeError("mp4 videos need imageio-ffmpeg (pip install imageio-ffmpeg, a declared dependency "
+                           "of sva_jax), or pass --videos-per-task 0") from None
+
+
 def write_video(path: str, frames: np.ndarray, fps: float) -> None:
     """H.264 mp4 through imageio-ffmpeg (yuv420p, so every player opens it)."""
     import imageio.v2 as imageio
@@ -115,8 +124,8 @@ def write_video(path: str, frames: np.ndarray, fps: float) -> None:
 
 
 def _write_video(imageio, path: str, frames: np.ndarray, fps: float) -> None:
-    with imageio.get_writer(path, fps=fps, codec="libx264", macro_block_size=1, ffmpeg_log_level="error",
-                            output_params=["-pix_fmt", "yuv420p"]) as writer:
+    with imageio.get_writer(path, format="FFMPEG", fps=fps, codec="libx264", macro_block_size=1,
+                            ffmpeg_log_level="error", output_params=["-pix_fmt", "yuv420p"]) as writer:
         for f in frames:
             writer.append_data(f)
 
@@ -170,6 +179,13 @@ def format_table(metrics: dict) -> str:
     return "\n".join(lines)
 
 
+def format_timing(timing: dict) -> str:
+    """One line: rollout wall time after compilation, and throughput."""
+    return (f"rollouts: {timing['worlds']} episodes, {timing['control_steps']} control steps in {timing['run_s']:.1f} s "
+            f"after {timing['compile_s']:.1f} s of compilation ({timing['episodes_per_s']:.2f} episodes/s, "
+            f"{timing['control_steps'] / max(timing['run_s'], 1e-9):.0f} control steps/s)")
+
+
 def _report_md(results, metrics: dict, header: dict, videos: list[str]) -> str:
     rows = ["| task | success | 95 % Wilson CI | trace error (px) | path->trace | trace->path | mean steps |",
             "| --- | --- | --- | --- | --- | --- | --- |"]
@@ -184,6 +200,7 @@ def _report_md(results, metrics: dict, header: dict, videos: list[str]) -> str:
                 f"{metrics['path_to_trace']:.2f} | {metrics['trace_to_path']:.2f} | |")
     lines = [f"# Evaluation: {header['policy']} on {header['trace_set']} traces", ""]
     lines += [f"- {k}: {v}" for k, v in header.items()]
+    lines += [f"- {format_timing(results.timing)}"]
     lines += ["", f"Success (mean over tasks {metrics['success']['mean_over_tasks'] * 100:.1f} %) and trace following "
               f"(pixels at {results.image_hw[1]}x{results.image_hw[0]}; 0.5 x (path->trace + trace->path), both "
               "curves resampled by arc length):", ""] + rows

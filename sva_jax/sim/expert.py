@@ -28,7 +28,7 @@ from sva_jax.suite.task import Task
 
 Array = Any
 
-MAX_PHASES = 12
+MAX_PHASES = 16  # two pick-and-places, or a knob turn and a pick-and-place
 OPEN, CLOSE = -1.0, 1.0
 
 

@@ -5,13 +5,22 @@ from __future__ import annotations
 from sva_jax.suite.task import Atom, Entity, Region, Task, TaskSpecError
 
 
+# "libero": the paper's setup, libero10 (with actions) plus libero90 (use as actionless video with
+# --data.actionless-tasks libero90).
+SUITES = ("tiny", "libero10", "libero90", "libero")
+
+
 def get_suite(name: str) -> tuple[Task, ...]:
     """The tasks of a named suite."""
     if name == "tiny":
         from sva_jax.suite import tiny
 
         return tiny.tasks()
-    raise KeyError(f"unknown suite {name!r}; known: ['tiny']")
+    if name in ("libero10", "libero90", "libero"):
+        from sva_jax.suite import libero
+
+        return libero.tasks("libero10") + libero.tasks("libero90") if name == "libero" else libero.tasks(name)
+    raise KeyError(f"unknown suite {name!r}; known: {list(SUITES)}")
 
 
 def scenes(tasks) -> dict[str, tuple[Task, ...]]:
@@ -22,4 +31,4 @@ def scenes(tasks) -> dict[str, tuple[Task, ...]]:
     return {k: tuple(v) for k, v in out.items()}
 
 
-__all__ = ["Atom", "Entity", "Region", "Task", "TaskSpecError", "get_suite", "scenes"]
+__all__ = ["Atom", "Entity", "Region", "Task", "TaskSpecError", "SUITES", "get_suite", "scenes"]

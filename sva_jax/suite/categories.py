@@ -8,6 +8,10 @@ MJX has no cylinder-box collision, so round things are convex prisms
 (``Part("prism", ...)``: an n-sided prism or frustum given as a convex mesh).
 Coordinates are in the body frame: x forward (towards the camera), y left,
 z up; the body origin sits ``base_offset`` above the surface it rests on.
+
+The first entries serve the ``tiny`` suite; those after them are LIBERO's
+categories for ``libero10`` / ``libero90`` (``suite/bddl.py`` maps LIBERO's
+names onto them). What they approximate is said where they are defined.
 """
 
 from __future__ import annotations
@@ -146,6 +150,65 @@ OBJECTS: dict[str, ObjectCategory] = {
     )
 }
 
+# LIBERO's objects (libero90 / libero10), approximated by primitives of about their real size.
+# Mugs lose their handles, bottles and cartons are upright prisms / boxes, the frying pan is a
+# handle-less disc. Boxes keep their short side along y, across the gripper's jaw at yaw 0.
+RED = (0.78, 0.12, 0.1, 1.0)
+YELLOW = (0.95, 0.8, 0.2, 1.0)
+OBJECTS.update({
+    c.name: c
+    for c in (
+        ObjectCategory(  # squeeze bottle, 8 cm tall
+            "ketchup", (Part("box", (0.022, 0.028, 0.04), rgba=RED),), mass=0.12,
+            base_offset=0.04, top_height=0.04, footprint_radius=0.038, grasp_height=0.015,
+        ),
+        ObjectCategory(  # small carton, 6 x 6 x 10 cm
+            "milk", (Part("box", (0.03, 0.03, 0.05), rgba=WHITE),), mass=0.15,
+            base_offset=0.05, top_height=0.05, footprint_radius=0.045, grasp_height=0.02,
+        ),
+        ObjectCategory(  # pudding-mix box, 6 x 4.4 x 3.2 cm
+            "chocolate_pudding", (Part("box", (0.03, 0.022, 0.016), rgba=(0.4, 0.22, 0.12, 1.0)),), mass=0.06,
+            base_offset=0.016, top_height=0.016, footprint_radius=0.038, grasp_height=0.0,
+        ),
+        ObjectCategory(  # dressing bottle, 8 cm tall, narrowing to the top
+            "new_salad_dressing", (Part("prism", (0.022, 0.018, 0.04, 12), rgba=(0.85, 0.85, 0.6, 1.0)),),
+            mass=0.1, base_offset=0.04, top_height=0.04, footprint_radius=0.025, grasp_height=0.012,
+        ),
+        ObjectCategory(  # stove-top coffee maker, 9 cm tall, octagonal
+            "moka_pot", (Part("prism", (0.032, 0.026, 0.045, 8), rgba=STEEL),), mass=0.3,
+            base_offset=0.045, top_height=0.045, footprint_radius=0.036, grasp_height=0.015,
+        ),
+        ObjectCategory(  # 8-inch pan without its handle (which would not fit LIBERO's layouts'
+            # bounding-radius check): too wide for the expert's centred top-down grasp
+            "chefmate_8_frypan", (Part("prism", (0.075, 0.09, 0.02, 16), rgba=DARK),),
+            mass=0.6, base_offset=0.02, top_height=0.02, footprint_radius=0.092, grasp_height=0.0,
+        ),
+        ObjectCategory(  # shallow tray, 3 cm walls
+            "wooden_tray", _basket_parts(0.09, 0.006, 0.03, WOOD), mass=0.5,
+            base_offset=0.0, top_height=0.034, footprint_radius=0.13, container=True, support=True,
+            support_radius=0.07, inner_half=(0.08, 0.08), rim_height=0.03, grasp_height=0.02,
+        ),
+    )
+})
+
+
+def _recoloured(base: str, name: str, rgba, extra: tuple[Part, ...] = ()) -> ObjectCategory:
+    """Same shape as ``base`` in another colour (plus visual-only parts)."""
+    c = OBJECTS[base]
+    return dataclasses.replace(c, name=name, parts=tuple(dataclasses.replace(p, rgba=rgba) for p in c.parts) + extra)
+
+
+OBJECTS.update({
+    c.name: c
+    for c in (
+        _recoloured("milk", "orange_juice", (0.95, 0.55, 0.1, 1.0)),
+        _recoloured("white_mug", "porcelain_mug", WHITE),  # LIBERO's "white mug"
+        _recoloured("white_mug", "red_coffee_mug", RED),
+        _recoloured("white_mug", "white_yellow_mug", WHITE,  # a yellow band, visual only
+                    (Part("prism", (0.0285, 0.0285, 0.008, 12), (0.0, 0.0, 0.012), YELLOW, collide=False),)),
+    )
+})
+
 _DRAWER = Joint(
     kind="slide", role="drawer", axis=(-1.0, 0.0, 0.0), pos=(0.0, 0.0, 0.0), range=(0.0, 0.16),
     default=0.0, on_threshold=0.10, off_threshold=0.02, damping=8.0,
@@ -188,6 +251,14 @@ FIXTURES: dict[str, FixtureCategory] = {
         ),
     )
 }
+FIXTURES["white_cabinet"] = dataclasses.replace(  # LIBERO's white cabinet: the wooden one's proxy, painted
+    FIXTURES["wooden_cabinet"], name="white_cabinet",
+    parts=tuple(dataclasses.replace(p, rgba=WHITE) for p in FIXTURES["wooden_cabinet"].parts),
+)
+FIXTURES["wooden_two_layer_shelf"] = FixtureCategory(  # a solid block: its two compartments are not modelled
+    "wooden_two_layer_shelf", (Part("box", (0.09, 0.12, 0.1), (0.0, 0.0, 0.1), WOOD),),
+    footprint_radius=0.15, support=True, support_radius=0.06, top_height=0.2,
+)
 
 
 def lookup(category: str) -> ObjectCategory | FixtureCategory:

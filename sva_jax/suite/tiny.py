@@ -6,7 +6,6 @@ vectorized batch (one compile). Used by the tests and by the default run.
 
 from __future__ import annotations
 
-import math
 
 from sva_jax.suite.task import Atom, Entity, Region, Task
 

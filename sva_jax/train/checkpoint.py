@@ -37,7 +37,8 @@ class RunFolderError(ValueError):
     """A run folder that cannot be used as asked (exists, differs, or holds nothing to restore)."""
 
 
-def _write_json(path: str, obj: Any) -> None:
+def write_json(path: str, obj: Any) -> None:
+    """Write ``obj`` as JSON so that a reader never sees a half-written file (temp file + rename)."""
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=2)
@@ -94,7 +95,7 @@ def prepare_run_dir(cfg: TrainConfig) -> str:
         os.makedirs(run_dir, exist_ok=True)
         path = os.path.join(run_dir, "config.json")
         if not os.path.exists(path):
-            _write_json(path, {"format": config_lib.CONFIG_FORMAT, "config": config_lib.to_json(cfg)})
+            write_json(path, {"format": config_lib.CONFIG_FORMAT, "config": config_lib.to_json(cfg)})
     return run_dir
 
 
@@ -119,7 +120,7 @@ def stage_done(run_dir: str, stage: str) -> dict | None:
 
 def mark_stage_done(run_dir: str, stage: str, info: dict) -> None:
     if jax.process_index() == 0:
-        _write_json(stage_done_path(run_dir, stage), info)
+        write_json(stage_done_path(run_dir, stage), info)
 
 
 class StageCheckpoints:

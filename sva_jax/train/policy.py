@@ -94,12 +94,10 @@ def bundle_from_run(run_dir: str, cfg: TrainConfig) -> PolicyBundle:
         del history_mask  # training windows repeat the first frame the same way, unflagged to the model
         return stats.unnormalize(act_n(history, trace, lang, key))
 
-    video = None
-    if predict_video is not None:
-        def video(history, history_mask, trace, lang, key):
-            del history_mask
-            future, actions = predict_video(history, trace, lang, key)
-            return future, stats.unnormalize(actions)
+    def video(history, history_mask, trace, lang, key):
+        del history_mask
+        future, actions = predict_video(history, trace, lang, key)
+        return future, stats.unnormalize(actions)
 
     data_json = os.path.join(run_dir, "data.json")  # absolute paths, written when training started
     robot = ckpt_lib.read_json(data_json).get("robot") if os.path.exists(data_json) else None
@@ -112,7 +110,7 @@ def bundle_from_run(run_dir: str, cfg: TrainConfig) -> PolicyBundle:
         name=name, model=cfg.model, run_dir=run_dir, step=step, suite=cfg.data.suite, data_dir=data_dir,
         window=programs.window_spec(cfg), uses_trace=uses_trace, action_stats=stats, act=act,
         embed_language=lambda texts: encoder(list(texts)).astype(np.float32),
-        predict_video=video, encode_frames=encode_frames,
+        predict_video=video if predict_video is not None else None, encode_frames=encode_frames,
     )
 
 

@@ -30,7 +30,7 @@ from sva_jax.models import sva as sva_lib
 from sva_jax.models import vae as vae_lib
 from sva_jax.models.diffusion_policy import DiffusionPolicy
 from sva_jax.models.text import TextEncoder
-from sva_jax.suite import get_suite
+from sva_jax.suite import SUITES, get_suite
 
 Array = Any
 
@@ -47,15 +47,29 @@ class DataFiles:
         return self.robot + self.video
 
 
+def actionless_names(cfg: TrainConfig) -> set[str]:
+    """``data.actionless_tasks`` with suite names expanded to their tasks ("libero90" in the ``libero`` suite)."""
+    d = cfg.data
+    names = [t.name for t in get_suite(d.suite)]
+    out = set()
+    for entry in d.actionless_tasks:
+        out |= {t.name for t in get_suite(entry)} if entry in SUITES else {entry}
+    unknown = sorted(out - set(names))
+    if unknown:
+        raise ValueError(f"data.actionless_tasks: {unknown} not in suite {d.suite!r}; known: {names}")
+    if len(out) == len(names):
+        raise ValueError(f"data.actionless_tasks: every task of suite {d.suite!r} is actionless; "
+                         "the finetune stage needs tasks with actions")
+    return out
+
+
 def data_files(cfg: TrainConfig) -> DataFiles:
     d = cfg.data
     names = [t.name for t in get_suite(d.suite)]
-    unknown = sorted(set(d.actionless_tasks) - set(names))
-    if unknown:
-        raise ValueError(f"data.actionless_tasks: {unknown} not in suite {d.suite!r}; known: {names}")
+    actionless = actionless_names(cfg)
     path = lambda n: os.path.join(d.resolved_dir(), f"{n}_demo.hdf5")  # noqa: E731  (generate.task_path's layout)
-    robot = tuple(path(n) for n in names if n not in d.actionless_tasks)
-    video = tuple(path(n) for n in names if n in d.actionless_tasks) + tuple(d.extra_video)
+    robot = tuple(path(n) for n in names if n not in actionless)
+    video = tuple(path(n) for n in names if n in actionless) + tuple(d.extra_video)
     return DataFiles(robot, video)
 
 

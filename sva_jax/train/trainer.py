@@ -30,7 +30,6 @@ from sva_jax.data import hdf5, windows
 from sva_jax.data.loader import Loader, Source
 from sva_jax.logging.mcap_log import McapLogger
 from sva_jax.metrics import video as video_metrics
-from sva_jax.models import sva as sva_lib
 from sva_jax.models import vae as vae_lib
 from sva_jax.train import checkpoint as ckpt_lib
 from sva_jax.train import optim, programs, sharding
@@ -128,7 +127,7 @@ def dataset_facts(cfg: TrainConfig, files: programs.DataFiles, run_dir: str) -> 
             stats = windows.ActionStats.from_datasets(datasets, split="train")
             if jax.process_index() == 0:
                 stats.save(stats_file)
-                ckpt_lib._write_json(os.path.join(run_dir, "data.json"), {
+                ckpt_lib.write_json(os.path.join(run_dir, "data.json"), {
                     "robot": [os.path.abspath(p) for p in files.robot],
                     "video": [os.path.abspath(p) for p in files.video], "languages": list(languages)})
         return stats, languages

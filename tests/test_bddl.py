@@ -1,0 +1,215 @@
+"""BDDL reader and the libero10 / libero90 suites: parsing, mapping, errors, coverage, scene builds."""
+
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from sva_jax.sim import scene as scene_lib
+from sva_jax.suite import Atom, bddl, categories, get_suite, libero, scenes
+from sva_jax.suite.task import validate
+
+STOVE_MOKA = "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it.bddl"
+CABINET = "KITCHEN_SCENE10_close_the_top_drawer_of_the_cabinet_and_put_the_black_bowl_on_top_of_it.bddl"
+
+
+def _bundled(suite: str, name: str) -> str:
+    path = os.path.join(libero.BDDL_DIR, libero.SUITE_DIRS[suite], name)
+    assert os.path.exists(path)
+    return path
+
+
+def _variant(tmp_path, old: str, new: str, name: str = STOVE_MOKA) -> str:
+    text = open(_bundled("libero10", name)).read()
+    assert old in text
+    path = tmp_path / name
+    path.write_text(text.replace(old, new))
+    return str(path)
+
+
+# ---------------------------------------------------------------------- parse
+def test_parse_stove_moka_pot():
+    p = bddl.parse(_bundled("libero10", STOVE_MOKA))
+    assert p.language == "turn on the stove and put the moka pot on it"
+    assert p.fixtures == {"kitchen_table": "kitchen_table", "flat_stove_1": "flat_stove"}
+    assert p.objects == {"chefmate_8_frypan_1": "chefmate_8_frypan", "moka_pot_1": "moka_pot"}
+    assert set(p.regions) == {"kitchen_table_flat_stove_init_region", "kitchen_table_frypan_init_region",
+                              "kitchen_table_moka_pot_init_region", "flat_stove_1_cook_region"}
+    stove = p.regions["kitchen_table_flat_stove_init_region"]
+    assert stove.target == "kitchen_table"
+    np.testing.assert_allclose(stove.ranges, [(-0.21, 0.19, -0.19, 0.21)])
+    assert stove.yaw == ((0.0, 0.0),)
+    assert p.regions["flat_stove_1_cook_region"].ranges == ()
+    assert p.obj_of_interest == ("moka_pot_1", "flat_stove_1")
+    assert ("On", "moka_pot_1", "kitchen_table_moka_pot_init_region") in p.init
+    assert p.goal == (("Turnon", "flat_stove_1"), ("On", "moka_pot_1", "flat_stove_1_cook_region"))
+
+
+# -------------------------------------------------------------------- to_task
+def test_to_task_stove_moka_pot():
+    t = bddl.to_task(bddl.parse(_bundled("libero10", STOVE_MOKA)), max_steps=520)
+    assert t.name == STOVE_MOKA[:-5] and t.scene == "KITCHEN_SCENE3" and t.max_steps == 520
+    assert t.language == "turn on the stove and put the moka pot on it"
+    assert [(e.name, e.category) for e in t.fixtures] == [("flat_stove_1", "flat_stove")]  # the table is not an entity
+    assert {e.name: e.category for e in t.objects} == {"chefmate_8_frypan_1": "chefmate_8_frypan", "moka_pot_1": "moka_pot"}
+    stove = t.entity("flat_stove_1")
+    np.testing.assert_allclose(stove.region.x, (-0.21, -0.19))
+    np.testing.assert_allclose(stove.region.y, (0.19, 0.21))
+    assert stove.joint_init is None
+    assert t.goal == (Atom("TurnOn", ("flat_stove_1",)), Atom("On", ("moka_pot_1", "flat_stove_1")))
+
+
+def test_to_task_cabinet_yaw_joint_init_and_top_side():
+    t = bddl.to_task(bddl.parse(_bundled("libero90", CABINET)))
+    cab = t.entity("wooden_cabinet_1")
+    # LIBERO turns its cabinet by pi to face the robot; our proxy faces the robot at yaw 0.
+    np.testing.assert_allclose(cab.region.yaw, (0.0, 0.0), atol=1e-12)
+    joint = categories.FIXTURES["wooden_cabinet"].joint
+    assert joint.on_threshold <= cab.joint_init <= joint.range[1]  # (Open wooden_cabinet_1_top_region)
+    assert t.goal == (Atom("Close", ("wooden_cabinet_1",)), Atom("On", ("akita_black_bowl_1", "wooden_cabinet_1")))
+    # LIBERO's white cabinet already faces the robot at yaw 0 (its files leave it at 0).
+    white = bddl.to_task(bddl.parse(_bundled("libero90", "KITCHEN_SCENE5_close_the_top_drawer_of_the_cabinet.bddl")))
+    np.testing.assert_allclose(white.entity("white_cabinet_1").region.yaw, (0.0, 0.0), atol=1e-12)
+
+
+def test_to_task_shrinks_close_regions_about_their_centres():
+    f = _bundled("libero90", "LIVING_ROOM_SCENE2_pick_up_the_milk_and_put_it_in_the_basket.bddl")
+    p = bddl.parse(f)
+    t = bddl.to_task(p)
+    oj = t.entity("orange_juice_1").region
+    x0, y0, x1, y1 = p.regions["living_room_table_orange_juice_init_region"].ranges[0]
+    assert oj.center == pytest.approx((0.5 * (x0 + x1), 0.5 * (y0 + y1)))
+    assert oj.x[1] - oj.x[0] < x1 - x0  # shrunk: LIBERO's region is too close to the cream cheese's
+    validate(t)
+
+
+# --------------------------------------------------------------------- errors
+@pytest.mark.parametrize(
+    "old, new, field, fragment",
+    [
+        ("(:goal", "(:notgoal", ":notgoal", "unknown section"),
+        ("  (:goal\n    (And (Turnon flat_stove_1) (On moka_pot_1 flat_stove_1_cook_region))\n  )\n", "", ":goal", "missing"),
+        ("(-0.21000000000000002 0.19 -0.19 0.21000000000000002)", "(-0.21 0.19 -0.19)", ":regions",
+         "flat_stove_init_region: :ranges needs 4 numbers"),
+        ("(-0.21000000000000002 0.19 -0.19 0.21000000000000002)", "(-0.21 0.19 -0.19 abc)", ":regions",
+         "flat_stove_init_region: :ranges needs 4 numbers"),
+        ("(Turnon flat_stove_1)", "(Levitate flat_stove_1)", ":goal", "unknown predicate 'Levitate'"),
+        ("(On moka_pot_1 flat_stove_1_cook_region)", "(On moka_pot_1 oven_1)", ":goal", "'oven_1' is not a declared"),
+        ("(On moka_pot_1 flat_stove_1_cook_region)", "(On moka_pot_1)", ":goal", "On takes 2 arguments"),
+        ("    moka_pot_1 - moka_pot\n", "    moka_pot_1\n", ":objects", "moka_pot_1: no category"),
+    ],
+)
+def test_malformed_file_names_file_and_field(tmp_path, old, new, field, fragment):
+    path = _variant(tmp_path, old, new)
+    with pytest.raises(bddl.BDDLError) as info:
+        bddl.parse(path)
+    assert not isinstance(info.value, bddl.UnsupportedTask)
+    msg = str(info.value)
+    assert msg.startswith(f"{STOVE_MOKA}: ({field})"), msg
+    assert fragment in msg, msg
+
+
+def test_unbalanced_parenthesis(tmp_path):
+    with pytest.raises(bddl.BDDLError, match=r"\(syntax\) 1 unclosed"):
+        bddl.parse(_variant(tmp_path, "(:obj_of_interest", "((:obj_of_interest"))
+
+
+@pytest.mark.parametrize(
+    "suite, name, field, reason",
+    [
+        ("libero10", "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it.bddl", ":fixtures",
+         "microwave_1: hinged doors are not modelled"),
+        ("libero90", "KITCHEN_SCENE1_open_the_bottom_drawer_of_the_cabinet.bddl", ":goal",
+         "wooden_cabinet_1_bottom_region: the cabinet proxy has one drawer"),
+        ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl", ":fixtures", "wine_rack_1: racks"),
+        ("libero90", "STUDY_SCENE4_pick_up_the_book_on_the_left_and_place_it_on_top_of_the_shelf.bddl", ":objects",
+         "category 'black_book' has no proxy"),
+        ("libero90", "LIVING_ROOM_SCENE6_put_the_chocolate_pudding_to_the_left_of_the_plate.bddl", ":goal",
+         "placing at a table region (living_room_table_plate_left_region)"),
+        ("libero90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it.bddl", ":goal",
+         "putting things in a drawer is not modelled"),
+        ("libero10", "KITCHEN_SCENE8_put_both_moka_pots_on_the_stove.bddl", ":goal", "both go On flat_stove_1"),
+    ],
+)
+def test_unsupported_file_names_reason(suite, name, field, reason):
+    with pytest.raises(bddl.UnsupportedTask) as info:
+        bddl.to_task(bddl.parse(_bundled(suite, name)))
+    assert isinstance(info.value, ValueError)
+    assert info.value.file == name and info.value.field == field
+    assert reason in info.value.reason, info.value.reason
+
+
+def test_unsupported_in_a_well_formed_variant(tmp_path):
+    """An init atom we cannot express is refused, never dropped."""
+    path = _variant(tmp_path, "(On moka_pot_1 kitchen_table_moka_pot_init_region)",
+                    "(On moka_pot_1 kitchen_table_moka_pot_init_region) (In moka_pot_1 chefmate_8_frypan_1)")
+    with pytest.raises(bddl.UnsupportedTask, match=r"\(:init\) \(In moka_pot_1 chefmate_8_frypan_1\)"):
+        bddl.to_task(bddl.parse(path))
+
+
+def test_expert_limit_reason_in_coverage():
+    cov = libero.coverage("libero90")
+    reason = cov["KITCHEN_SCENE3_put_the_frying_pan_on_the_stove.bddl"]
+    assert reason.startswith("(expert) chefmate_8_frypan_1") and "wide" in reason
+
+
+# --------------------------------------------------------------------- suites
+@pytest.mark.parametrize("suite", ["libero10", "libero90"])
+def test_suite_tasks_valid_unique_and_scenes_build(suite):
+    tasks = get_suite(suite)
+    assert len(tasks) >= (2 if suite == "libero10" else 30)
+    names = [t.name for t in tasks]
+    assert len(set(names)) == len(names)
+    for t in tasks:
+        validate(t)
+        assert t.max_steps == libero.MAX_STEPS[suite]
+    for name, group in scenes(tasks).items():
+        sc = scene_lib.build_scene(group)  # MuJoCo compile only
+        assert sc.name == name
+        assert {e.name for t in group for e in t.entities} == set(sc.entities)
+
+
+@pytest.mark.parametrize("suite", ["libero10", "libero90"])
+def test_coverage_covers_every_bundled_file_once(suite):
+    cov = libero.coverage(suite)
+    bundled = sorted(f for f in os.listdir(os.path.join(libero.BDDL_DIR, libero.SUITE_DIRS[suite])) if f.endswith(".bddl"))
+    assert sorted(cov) == bundled and len(bundled) == (10 if suite == "libero10" else 90)
+    ok = [f for f, s in cov.items() if s == "ok"]
+    assert sorted(t.name + ".bddl" for t in get_suite(suite)) == sorted(ok)
+    assert all(s == "ok" or len(s) > 10 for s in cov.values())
+
+
+def test_coverage_cli_prints_summary(capsys):
+    libero.main(["libero10"])
+    out = capsys.readouterr().out
+    ok = sum(s == "ok" for s in libero.coverage("libero10").values())
+    assert f"libero10: {ok} / 10 supported" in out
+    assert "| turn_on_the_stove_and_put_the_moka_pot_on_it | KITCHEN_SCENE3 | ok |" in out
+
+
+def test_tiny_stays_default_and_unknown_suite_lists_known():
+    assert get_suite("tiny")[0].scene == "TINY_KITCHEN"
+    with pytest.raises(KeyError, match="libero90"):
+        get_suite("libero100")
+
+
+# ---------------------------------------------------------------------- expert
+@pytest.mark.slow
+def test_expert_solves_a_libero_task_in_mjx():
+    """One LIBERO task end to end: the stove knob and a pick-and-place in one conjunction (~35 s on CPU)."""
+    from sva_jax.sim import env as env_lib
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import rollout
+
+    task = next(t for t in get_suite("libero10") if t.name == STOVE_MOKA[:-5])
+    env = env_lib.TabletopEnv([task], env_lib.EnvConfig(render=False))
+    tb, plans = env.task_batch([0]), expert_lib.plan_batch(env, [0])
+
+    @jax.jit
+    def run(keys, tb, plans):
+        return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=task.max_steps)
+
+    final, _ = run(jax.random.split(jax.random.PRNGKey(3), 1), tb, plans)
+    assert bool(final.success[0]), int(final.step[0])
+    assert int(final.step[0]) > 20  # it took a knob turn and a pick-and-place, not a free success at reset
