@@ -46,6 +46,7 @@ class DataConfig:
     image_size: int = 128  # frames and trace images, square
     max_episode_steps: int | None = None  # cap on generated episode length (None: each task's limit)
     actionless_tasks: tuple[str, ...] = ()  # tasks (or whole suites, e.g. libero90) used as video only (LIBERO-90's role)
+    exclude_tasks: tuple[str, ...] = ()  # tasks (or suites) not trained on at all (unseen-task experiments)
     extra_video: tuple[str, ...] = ()  # more HDF5 files used as actionless video (e.g. another embodiment)
     history: int = 4  # h' frames
     future: int = 4  # h frames

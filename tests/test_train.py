@@ -174,6 +174,9 @@ def test_paper_preset_uses_libero10_actions_and_libero90_video():
     everything = dataclasses.replace(cfg.data, actionless_tasks=("libero10", "libero90"))
     with pytest.raises(ValueError, match="finetune stage needs tasks with actions"):
         programs.data_files(dataclasses.replace(cfg, data=everything))
+    unseen = dataclasses.replace(cfg.data, actionless_tasks=(), exclude_tasks=("libero90",))
+    files = programs.data_files(dataclasses.replace(cfg, data=unseen))
+    assert base(files.robot) == {t.name for t in get_suite("libero10")} and files.video == ()
     with pytest.raises(ValueError, match="not in suite 'tiny'"):
         programs.data_files(dataclasses.replace(cfg, data=dataclasses.replace(everything, suite="tiny")))
 

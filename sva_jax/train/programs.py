@@ -47,26 +47,29 @@ class DataFiles:
         return self.robot + self.video
 
 
-def actionless_names(cfg: TrainConfig) -> set[str]:
-    """``data.actionless_tasks`` with suite names expanded to their tasks ("libero90" in the ``libero`` suite)."""
+def _expand(cfg: TrainConfig, field: str) -> set[str]:
+    """A task-list field of ``cfg.data`` with suite names expanded to their tasks, checked against the suite."""
     d = cfg.data
-    names = [t.name for t in get_suite(d.suite)]
+    names = {t.name for t in get_suite(d.suite)}
     out = set()
-    for entry in d.actionless_tasks:
+    for entry in getattr(d, field):
         out |= {t.name for t in get_suite(entry)} if entry in SUITES else {entry}
-    unknown = sorted(out - set(names))
+    unknown = sorted(out - names)
     if unknown:
-        raise ValueError(f"data.actionless_tasks: {unknown} not in suite {d.suite!r}; known: {names}")
-    if len(out) == len(names):
-        raise ValueError(f"data.actionless_tasks: every task of suite {d.suite!r} is actionless; "
-                         "the finetune stage needs tasks with actions")
+        raise ValueError(f"data.{field}: {unknown} not in suite {d.suite!r}; known: {sorted(names)}")
     return out
 
 
 def data_files(cfg: TrainConfig) -> DataFiles:
+    """Robot files (actions train the policy) and video files: ``data.actionless_tasks`` (a task or a
+    whole suite, e.g. "libero90" in the ``libero`` suite) plus ``data.extra_video``; ``data.exclude_tasks``
+    are left out entirely."""
     d = cfg.data
-    names = [t.name for t in get_suite(d.suite)]
-    actionless = actionless_names(cfg)
+    excluded, actionless = _expand(cfg, "exclude_tasks"), _expand(cfg, "actionless_tasks")
+    names = [t.name for t in get_suite(d.suite) if t.name not in excluded]
+    if not [n for n in names if n not in actionless]:
+        raise ValueError(f"data.actionless_tasks / data.exclude_tasks leave no task of suite {d.suite!r} with "
+                         "actions; the finetune stage needs tasks with actions")
     path = lambda n: os.path.join(d.resolved_dir(), f"{n}_demo.hdf5")  # noqa: E731  (generate.task_path's layout)
     robot = tuple(path(n) for n in names if n not in actionless)
     video = tuple(path(n) for n in names if n in actionless) + tuple(d.extra_video)

@@ -1,0 +1,29 @@
+"""``python -m experiments.run --experiment steerability|actionless|trace_encoding [--preset demo|gpu|paper]``.
+
+Trains every variant (resumable), evaluates each on the unseen tasks' held-out
+traces, and writes ``{experiment}.md`` / ``.json`` / ``.mcap`` next to the runs.
+"""
+
+import sys
+
+import tyro
+
+from experiments import actionless, steerability, trace_encoding
+from experiments.runner import ExperimentConfig, prepare, run
+
+EXPERIMENTS = {e.name: e for e in (steerability.EXPERIMENT, actionless.EXPERIMENT, trace_encoding.EXPERIMENT)}
+
+
+def main(argv=None) -> None:
+    cfg = tyro.cli(ExperimentConfig, args=argv, prog="python -m experiments.run")
+    experiment = EXPERIMENTS[cfg.experiment]
+    try:
+        prepare(cfg, experiment)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    run(cfg, experiment)
+
+
+if __name__ == "__main__":
+    main()
