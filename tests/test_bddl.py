@@ -3,6 +3,7 @@
 import os
 
 import jax
+import mujoco
 import numpy as np
 import pytest
 
@@ -129,7 +130,6 @@ def test_unbalanced_parenthesis(tmp_path):
          "placing at a table region (living_room_table_plate_left_region)"),
         ("libero90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it.bddl", ":goal",
          "putting things in a drawer is not modelled"),
-        ("libero10", "KITCHEN_SCENE8_put_both_moka_pots_on_the_stove.bddl", ":goal", "both go On flat_stove_1"),
     ],
 )
 def test_unsupported_file_names_reason(suite, name, field, reason):
@@ -138,6 +138,40 @@ def test_unsupported_file_names_reason(suite, name, field, reason):
     assert isinstance(info.value, ValueError)
     assert info.value.file == name and info.value.field == field
     assert reason in info.value.reason, info.value.reason
+
+
+BASKET_PAIR = "LIVING_ROOM_SCENE2_put_both_the_cream_cheese_box_and_the_butter_in_the_basket.bddl"
+
+
+def test_shared_target_converts_into_a_row():
+    """Two objects In one basket: the task converts, the scene pairs them, the expert releases them apart."""
+    from sva_jax.sim import expert as expert_lib
+
+    t = bddl.to_task(bddl.parse(_bundled("libero10", BASKET_PAIR)))
+    assert t.goal == (Atom("In", ("cream_cheese_1", "basket_1")), Atom("In", ("butter_1", "basket_1")))
+    sc = scene_lib.build_scene([t])
+    m = sc.mj_model
+    geom = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+    pairs = {frozenset((int(a), int(b))) for a, b in zip(m.pair_geom1, m.pair_geom2)}
+    assert frozenset((geom("cream_cheese_1_geom0"), geom("butter_1_geom0"))) in pairs  # they meet in the basket
+    slots = expert_lib.row_slots(t)
+    (x1, y1, yaw1), (x2, y2, yaw2) = slots["cream_cheese_1"], slots["butter_1"]
+    inner = categories.OBJECTS["basket"].inner_half
+    assert yaw1 == yaw2 and max(abs(x1), abs(x2)) < 1e-9  # a row along the basket's y, the jaw across it
+    assert abs(y1) <= inner[1] and abs(y2) <= inner[1]  # both centres inside: In holds for both
+    short = [min(categories.half_extents(categories.OBJECTS[c])) for c in ("cream_cheese", "butter")]
+    assert y2 - y1 >= short[0] + short[1] + categories.ROW_GAP - 1e-9  # side by side, not overlapping
+    single = bddl.to_task(bddl.parse(_bundled("libero90", "LIVING_ROOM_SCENE2_pick_up_the_butter_and_put_it_in_the_basket.bddl")))
+    assert expert_lib.row_slots(single) == {}  # one object per target: released at the centre, as before
+
+
+def test_shared_target_that_does_not_fit_is_refused(tmp_path):
+    path = _variant(tmp_path, "(In cream_cheese_1 basket_1_contain_region) (In butter_1 basket_1_contain_region)",
+                    "(In cream_cheese_1 basket_1_contain_region) (In butter_1 basket_1_contain_region) "
+                    "(In milk_1 basket_1_contain_region) (In orange_juice_1 basket_1_contain_region)", name=BASKET_PAIR)
+    with pytest.raises(bddl.UnsupportedTask, match=r"\(:goal\) cream_cheese_1 and butter_1 and milk_1 and orange_juice_1 "
+                       r"all go In basket_1, but do not fit side by side: .*the basket's inside is 12.0 cm"):
+        bddl.to_task(bddl.parse(path))
 
 
 def test_unsupported_in_a_well_formed_variant(tmp_path):
@@ -213,3 +247,29 @@ def test_expert_solves_a_libero_task_in_mjx():
     final, _ = run(jax.random.split(jax.random.PRNGKey(3), 1), tb, plans)
     assert bool(final.success[0]), int(final.step[0])
     assert int(final.step[0]) > 20  # it took a knob turn and a pick-and-place, not a free success at reset
+
+
+@pytest.mark.slow
+def test_expert_puts_two_objects_in_one_basket_in_mjx():
+    """Alphabet soup and cream cheese into one basket, side by side (~45 s on CPU, no rendering)."""
+    from sva_jax.sim import env as env_lib
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates, rollout
+
+    name = "LIVING_ROOM_SCENE1_put_both_the_alphabet_soup_and_the_cream_cheese_box_in_the_basket"
+    task = next(t for t in get_suite("libero10") if t.name == name)
+    env = env_lib.TabletopEnv([task], env_lib.EnvConfig(render=False))
+    tb, plans = env.task_batch([0, 0]), expert_lib.plan_batch(env, [0, 0])
+
+    @jax.jit
+    def run(keys, tb, plans):
+        return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=task.max_steps)
+
+    final, _ = run(jax.random.split(jax.random.PRNGKey(0), 2), tb, plans)
+    assert np.asarray(final.success).all(), np.asarray(final.step)
+    goal = predicates.goal_arrays(env.scene, task)
+    for w in range(2):
+        data = jax.tree.map(lambda x: x[w], final.data)
+        assert np.asarray(predicates.atom_values(goal, data))[:2].all()  # both In the basket
+        soup, cheese = (np.asarray(data.xpos[env.scene.entities[n].body]) for n in ("alphabet_soup_1", "cream_cheese_1"))
+        assert np.linalg.norm(soup[:2] - cheese[:2]) > 0.04  # side by side, not one inside the other

@@ -28,7 +28,7 @@ from sva_jax.suite.task import Task
 
 Array = Any
 
-MAX_PHASES = 16  # two pick-and-places, or a knob turn and a pick-and-place
+MAX_PHASES = 24  # three pick-and-places, or a knob turn and two pick-and-places
 OPEN, CLOSE = -1.0, 1.0
 
 
@@ -41,7 +41,11 @@ class Phase:
     tol: float = 0.008  # metres
     min_steps: int = 0
     max_steps: int = 60
-    align_yaw: bool = False  # take the gripper yaw from the anchor's frame (boxes), else 0
+    align_yaw: bool = False  # take the gripper yaw from the anchor's frame (boxes), else ``yaw``
+    yaw: float = 0.0  # gripper yaw when not align_yaw; with long_grasp, the yaw to stay nearest to
+    long_grasp: bool = False  # align_yaw with the jaw across the box's long side (its x side if turn = pi/2)
+    turn: float = 0.0  # long_grasp: pi/2 if the box's long side is its x side, 0 if its y side
+    held: int = -1  # site of the held object: the waypoint's x, y are for it instead of the TCP
 
 
 @jax.tree_util.register_dataclass
@@ -55,6 +59,10 @@ class Plan:
     min_steps: Array  # (P,) int32
     max_steps: Array  # (P,) int32
     align_yaw: Array  # (P,) bool
+    yaw: Array  # (P,)
+    long_grasp: Array  # (P,) bool
+    turn: Array  # (P,)
+    held: Array  # (P,) int32, -1 = none
     num_phases: Array  # () int32
 
 
@@ -68,7 +76,14 @@ class ExpertState:
     entered: Array  # () bool: whether the current phase has latched its anchor
 
 
-def _pick_and_place(scene, obj: str, target: str, into: bool) -> list[Phase]:
+ROW_CLEARANCE = 0.05  # extra height above a target that already holds a row-mate
+
+
+def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float, float, float] | None = None) -> list[Phase]:
+    """Pick ``obj`` and release it On / In ``target``: at the target's centre, or with ``slot`` =
+    (dx, dy, yaw) at that world offset with the gripper at that yaw (a row, see :func:`row_slots`):
+    the jaw across the row, so that opening it never reaches a neighbour, and a box gripped
+    across its long side, so that its short side lies along the row."""
     o, t = scene.entities[obj], scene.entities[target]
     oc, tc = categories.lookup(o.category), categories.lookup(t.category)
     g = oc.grasp_height
@@ -79,16 +94,60 @@ def _pick_and_place(scene, obj: str, target: str, into: bool) -> list[Phase]:
     else:
         release = tc.top_height + oc.base_offset + g + 0.012
         above = tc.top_height + 2 * oc.base_offset + g + 0.06
+    if slot is None:
+        return [
+            Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, align_yaw=boxy),
+            Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, align_yaw=boxy),
+            Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, align_yaw=boxy),
+            Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015),
+            Phase(t.site, (0.0, 0.0, max(above, g + 0.14)), CLOSE, speed=0.8, tol=0.012),
+            Phase(t.site, (0.0, 0.0, release), CLOSE, speed=0.4, tol=0.008),
+            Phase(t.site, (0.0, 0.0, release), OPEN, speed=0.2, tol=1.0, min_steps=6),
+            Phase(t.site, (0.0, 0.0, release + 0.12), OPEN, speed=0.6, tol=0.02),
+        ]
+    dx, dy, yaw = slot
+    hx, hy = categories.half_extents(oc)
+    grip = dict(align_yaw=boxy, long_grasp=boxy, turn=0.5 * math.pi if hx >= hy else 0.0, yaw=yaw)
     return [
-        Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, align_yaw=boxy),
-        Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, align_yaw=boxy),
-        Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, align_yaw=boxy),
-        Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015),
-        Phase(t.site, (0.0, 0.0, max(above, g + 0.14)), CLOSE, speed=0.8, tol=0.012),
-        Phase(t.site, (0.0, 0.0, release), CLOSE, speed=0.4, tol=0.008),
-        Phase(t.site, (0.0, 0.0, release), OPEN, speed=0.2, tol=1.0, min_steps=6),
-        Phase(t.site, (0.0, 0.0, release + 0.12), OPEN, speed=0.6, tol=0.02),
+        Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **grip),
+        Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **grip),
+        Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **grip),
+        Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015, yaw=yaw),
+        Phase(t.site, (dx, dy, max(above + ROW_CLEARANCE, g + 0.14)), CLOSE, speed=0.8, tol=0.012, yaw=yaw),
+        # The held object's centre, not the TCP, is brought over the slot (it may sit off-centre in the jaw).
+        Phase(t.site, (dx, dy, release), CLOSE, speed=0.3, tol=0.004, min_steps=6, yaw=yaw, held=o.site),
+        Phase(t.site, (dx, dy, release), OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=yaw),
+        Phase(t.site, (dx, dy, release + 0.12), OPEN, speed=0.6, tol=0.02, yaw=yaw),
     ]
+
+
+def _fold(angle: float) -> float:
+    """An angle modulo pi, in [-pi/2, pi/2) (a parallel jaw is symmetric under a half turn)."""
+    return (angle + 0.5 * math.pi) % math.pi - 0.5 * math.pi
+
+
+def row_slots(task: Task) -> dict[str, tuple[float, float, float]]:
+    """Objects that share an On / In target -> (dx, dy, gripper yaw) of their release in the world.
+
+    The row of :func:`sva_jax.suite.categories.row_slots`, in the target frame at the middle of
+    its region's yaw range; the gripper yaw puts the jaw across the row. Objects alone on their
+    target are absent (they go to its centre)."""
+    by_target: dict[str, list] = {}
+    for atom in task.goal:
+        if atom.predicate in ("On", "In"):
+            by_target.setdefault(atom.args[1], []).append(atom)
+    out: dict[str, tuple[float, float, float]] = {}
+    for target, atoms in by_target.items():
+        if len(atoms) < 2:
+            continue
+        t = task.entity(target)
+        angle, centres = categories.row_slots(categories.lookup(t.category), atoms[0].predicate,
+                                              tuple(categories.OBJECTS[task.entity(a.args[0]).category] for a in atoms))
+        tyaw = 0.5 * (t.region.yaw[0] + t.region.yaw[1])
+        c, s = math.cos(tyaw), math.sin(tyaw)
+        for a, (x, y) in zip(atoms, centres):
+            out[a.args[0]] = (c * x - s * y, s * x + c * y, _fold(tyaw + angle))
+    return out
 
 
 def _drawer(scene, fixture: str, open_: bool) -> list[Phase]:
@@ -134,12 +193,16 @@ def _knob(scene, fixture: str, turn_on: bool, start: float) -> list[Phase]:
 
 
 def phases_for(scene, task: Task) -> list[Phase]:
-    """The phase list that solves ``task`` (goal atoms are solved in order)."""
+    """The phase list that solves ``task`` (goal atoms are solved in order, except that a fixture
+    receiving a row of objects is worked first: the row would stand in its lever's way)."""
+    slots = row_slots(task)
+    row_targets = {a.args[1] for a in task.goal if a.predicate in ("On", "In") and a.args[0] in slots}
+    goal = sorted(task.goal, key=lambda a: not (a.predicate not in ("On", "In") and a.args[0] in row_targets))
     phases: list[Phase] = []
-    for atom in task.goal:
+    for atom in goal:
         pred, args = atom.predicate, atom.args
         if pred in ("On", "In"):
-            phases += _pick_and_place(scene, args[0], args[1], into=pred == "In")
+            phases += _pick_and_place(scene, args[0], args[1], into=pred == "In", slot=slots.get(args[0]))
         elif pred in ("Open", "Close"):
             phases += _drawer(scene, args[0], open_=pred == "Open")
         else:
@@ -162,7 +225,8 @@ def make_plan(scene, task: Task) -> Plan:
         grip=arr(lambda p: p.grip, np.float32), speed=arr(lambda p: p.speed, np.float32),
         tol=arr(lambda p: p.tol, np.float32), min_steps=arr(lambda p: p.min_steps, np.int32),
         max_steps=arr(lambda p: p.max_steps, np.int32), align_yaw=arr(lambda p: p.align_yaw, bool),
-        num_phases=np.int32(n),
+        yaw=arr(lambda p: p.yaw, np.float32), long_grasp=arr(lambda p: p.long_grasp, bool),
+        turn=arr(lambda p: p.turn, np.float32), held=arr(lambda p: p.held, np.int32), num_phases=np.int32(n),
     )
 
 
@@ -189,11 +253,17 @@ def act(env, plan: Plan, es: ExpertState, data) -> tuple[Array, ExpertState]:
     anchor = plan.anchor[k]
     # Latch the anchor the first step of a phase.
     latched = jnp.where(es.entered, es.latched, data.site_xpos[anchor])
-    yaw_now = jnp.where(plan.align_yaw[k], _box_yaw(data.site_xmat[anchor].reshape(3, 3)), 0.0)
+    mat = data.site_xmat[anchor].reshape(3, 3)
+    # long_grasp: the jaw (along the gripper's y) across the box's long side, the solution nearest plan.yaw.
+    across = jnp.arctan2(mat[1, 0], mat[0, 0]) + plan.turn[k] - plan.yaw[k]
+    long_yaw = plan.yaw[k] + jnp.mod(across + jnp.pi / 2, jnp.pi) - jnp.pi / 2
+    aligned = jnp.where(plan.long_grasp[k], long_yaw, _box_yaw(mat))
+    yaw_now = jnp.where(plan.align_yaw[k], aligned, plan.yaw[k])
     latched_yaw = jnp.where(es.entered, es.latched_yaw, yaw_now)
     target = latched + plan.offset[k]
     pos, rot = control_lib.ee_pose(env.arm, data)
-    err = target - pos
+    held = data.site_xpos[jnp.maximum(plan.held[k], 0)]
+    err = target - jnp.where(plan.held[k] >= 0, jnp.stack([held[0], held[1], pos[2]]), pos)
     cfg = env.config.control
     a_pos = err / cfg.pos_scale
     a_pos = a_pos * jnp.minimum(1.0, plan.speed[k] / (jnp.max(jnp.abs(a_pos)) + 1e-9))

@@ -20,7 +20,8 @@ pairs that matter (MJX evaluates every candidate pair every step):
   ========  =======  ===========  =====================================
 
 Object-object contacts exist only as explicit pairs between the arguments
-of the scene's On / In goals (what is placed and where it goes), and parts
+of the scene's On / In goals (what is placed and where it goes) and between
+objects that one task puts On / In the same target (they meet there); parts
 marked ``pairs_only`` (basket walls) collide only through those pairs.
 """
 
@@ -157,23 +158,35 @@ def _add_part(spec: mujoco.MjSpec, body, part: categories.Part, name: str, group
     return g
 
 
+def _pair_parts(spec: mujoco.MjSpec, a: Entity, b: Entity, done: set[tuple[str, str]]) -> None:
+    """Explicit contacts between every colliding part of ``a`` and of ``b`` (once per geom pair)."""
+    a_parts = categories.lookup(a.category).parts
+    b_parts = categories.lookup(b.category).parts
+    for i, pa in enumerate(a_parts):
+        for j, pb in enumerate(b_parts):
+            g1, g2 = f"{a.name}_geom{i}", f"{b.name}_geom{j}"
+            if not (pa.collide and pb.collide) or (g1, g2) in done:
+                continue
+            done.add((g1, g2))
+            spec.add_pair(geomname1=g1, geomname2=g2, condim=3, friction=[1.0, 1.0, 0.005, 0.0001, 0.0001])
+
+
 def _add_goal_pairs(spec: mujoco.MjSpec, tasks: Sequence[Task]) -> None:
-    """Explicit contacts between what an On / In goal places and where it goes."""
+    """Explicit contacts between what an On / In goal places and where it goes, and between
+    objects that one task puts On / In the same target (they meet there)."""
     done: set[tuple[str, str]] = set()
+    shared: list[tuple[Entity, Entity]] = []
     for task in tasks:
+        by_target: dict[str, list[Entity]] = {}
         for atom in task.goal:
             if atom.predicate not in ("On", "In"):
                 continue
-            a, b = (task.entity(n) for n in atom.args)
-            a_parts = categories.lookup(a.category).parts
-            b_parts = categories.lookup(b.category).parts
-            for i, pa in enumerate(a_parts):
-                for j, pb in enumerate(b_parts):
-                    g1, g2 = f"{a.name}_geom{i}", f"{b.name}_geom{j}"
-                    if not (pa.collide and pb.collide) or (g1, g2) in done:
-                        continue
-                    done.add((g1, g2))
-                    spec.add_pair(geomname1=g1, geomname2=g2, condim=3, friction=[1.0, 1.0, 0.005, 0.0001, 0.0001])
+            _pair_parts(spec, task.entity(atom.args[0]), task.entity(atom.args[1]), done)
+            by_target.setdefault(atom.args[1], []).append(task.entity(atom.args[0]))
+        for objs in by_target.values():
+            shared += [tuple(sorted((a, b), key=lambda e: e.name)) for k, a in enumerate(objs) for b in objs[k + 1:]]
+    for a, b in shared:  # after every goal pair: scenes without shared targets keep their pairs as they were
+        _pair_parts(spec, a, b, done)
 
 
 def _union_entities(scene_name: str, tasks: Sequence[Task]) -> list[Entity]:

@@ -489,16 +489,22 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
             if joint is None or (joint.role == "knob") != (want == "knob"):
                 raise UnsupportedTask(file, ":goal", f"{text}: {args[0]} has no {want} in our proxy")
         goal.append(Atom(PREDICATE[pred], tuple(args)))
-    targets: dict[str, str] = {}
-    for a in goal:  # objects do not collide with each other except along their own goal pair
+    targets: dict[str, list[Atom]] = {}
+    for a in goal:
         if a.predicate in ("On", "In"):
-            if a.args[1] in targets:
-                raise UnsupportedTask(
-                    file, ":goal",
-                    f"{targets[a.args[1]]} and {a.args[0]} both go {a.predicate} {a.args[1]}: placed objects do not "
-                    "collide with each other (only with their target), so two would interpenetrate",
-                )
-            targets[a.args[1]] = a.args[0]
+            targets.setdefault(a.args[1], []).append(a)
+    for target, atoms in targets.items():  # several objects, one target: they must fit side by side
+        if len(atoms) < 2:
+            continue
+        names = " and ".join(a.args[0] for a in atoms)
+        if len({a.predicate for a in atoms}) > 1:
+            raise UnsupportedTask(file, ":goal", f"{names} go both On and In {target}: one row per target is modelled")
+        try:
+            categories.row_slots(categories.lookup(proxy[target]), atoms[0].predicate,
+                                 tuple(categories.OBJECTS[proxy[a.args[0]]] for a in atoms))
+        except ValueError as e:
+            raise UnsupportedTask(file, ":goal", f"{names} all go {atoms[0].predicate} {target}, but do not fit "
+                                  f"side by side: {e}") from None
     for a in goal:  # a stack: the lower object must not be moved after the upper one lands on it
         if a.predicate in ("On", "In") and a.args[0] in targets:
             raise UnsupportedTask(file, ":goal", f"{a}: stacks (an object that is itself a target) are not modelled")

@@ -17,6 +17,7 @@ names onto them). What they approximate is said where they are defined.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 
 @dataclasses.dataclass(frozen=True)
@@ -267,3 +268,83 @@ def lookup(category: str) -> ObjectCategory | FixtureCategory:
     if category in FIXTURES:
         return FIXTURES[category]
     raise KeyError(f"unknown category {category!r}; known objects: {sorted(OBJECTS)}, fixtures: {sorted(FIXTURES)}")
+
+
+# ------------------------------------------------ several objects in one target
+# Where two or more objects go On / In one target, they stand in a row along the target's
+# longer usable axis (ties: its y axis, across the robot's reach, which keeps a row on the
+# stove clear of the knob at its front). The expert holds every object with its jaw across
+# the row, so opening the fingers never reaches a neighbour, and grips a box across its
+# long side, so the box's short side lies along the row.
+ROW_GAP = 0.01  # clearance between neighbours in a row, and between an object and a container wall
+ROW_ON_MARGIN = 0.01  # On: row centres stay this far inside the support radius
+
+
+def half_extents(category: ObjectCategory) -> tuple[float, float]:
+    """Half extents (x, y) in the body frame of an object's colliding parts."""
+    hx = hy = 0.0
+    for p in category.parts:
+        if not p.collide:
+            continue
+        if p.kind in ("box", "ellipsoid"):
+            ex, ey = p.size[0], p.size[1]
+        elif p.kind == "prism":
+            ex = ey = max(p.size[0], p.size[1])
+        else:  # sphere, capsule (upright)
+            ex = ey = p.size[0]
+        hx, hy = max(hx, abs(p.pos[0]) + ex), max(hy, abs(p.pos[1]) + ey)
+    return hx, hy
+
+
+def row_half_widths(category: ObjectCategory) -> tuple[float, float]:
+    """(along the row, across it): a box lies with its short side along the row, anything
+    else is taken at its widest both ways (the expert does not align to its frame)."""
+    hx, hy = half_extents(category)
+    if any(p.kind == "box" and p.collide for p in category.parts):
+        return min(hx, hy), max(hx, hy)
+    return max(hx, hy), max(hx, hy)
+
+
+def row_slots(target: ObjectCategory | FixtureCategory, predicate: str,
+              objects: tuple[ObjectCategory, ...]) -> tuple[float, tuple[tuple[float, float], ...]]:
+    """The row of ``objects`` (in order) going ``predicate`` (On / In) ``target``.
+
+    Returns (row angle in the target frame: 0 = along x, pi/2 = along y, and each object's
+    centre (x, y) in the target frame). Raises ValueError with the reason where they do not
+    fit side by side: In, the objects and ``ROW_GAP`` between them and to the walls must fit
+    the inner box (``inner_half``); On, centres ``ROW_ON_MARGIN`` inside ``support_radius``
+    must leave ``ROW_GAP`` between neighbours.
+    """
+    if predicate == "In":
+        usable = target.inner_half
+    elif predicate == "On":
+        usable = (target.support_radius, target.support_radius)
+    else:
+        raise ValueError(f"a row is for On / In, not {predicate}")
+    axis = 1 if usable[1] >= usable[0] else 0
+    length, across = usable[axis], usable[1 - axis]
+    widths = [row_half_widths(c) for c in objects]
+    names = " and ".join(c.name for c in objects)
+    need = sum(2 * w for w, _ in widths)
+    if predicate == "In":
+        gap = (2 * length - need) / (len(objects) + 1)
+        if gap < ROW_GAP:
+            raise ValueError(f"{names} side by side need {100 * (need + (len(objects) + 1) * ROW_GAP):.1f} cm, "
+                             f"the {target.name}'s inside is {200 * length:.1f} cm")
+        wide = [c.name for c, (_, w) in zip(objects, widths) if w > across - ROW_GAP]
+        if wide:
+            raise ValueError(f"{', '.join(wide)} too wide for the {target.name}'s inside across the row")
+        centres, edge = [], -length + gap
+        for w, _ in widths:
+            centres.append(edge + w)
+            edge += 2 * w + gap
+    else:
+        span = length - ROW_ON_MARGIN  # evenly spaced centres from -span to +span
+        step = 2 * span / (len(objects) - 1)
+        need_step = max(widths[i][0] + widths[i + 1][0] + ROW_GAP for i in range(len(objects) - 1))
+        if need_step > step + 1e-9:
+            raise ValueError(f"{names} side by side need {100 * need_step:.1f} cm between neighbouring centres, "
+                             f"the {target.name}'s support allows {100 * step:.1f} cm")
+        centres = [-span + i * step for i in range(len(objects))]
+    angle = 0.5 * math.pi if axis == 1 else 0.0
+    return angle, tuple((c, 0.0) if axis == 0 else (0.0, c) for c in centres)
