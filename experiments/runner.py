@@ -219,8 +219,12 @@ def run(cfg: ExperimentConfig, experiment: Experiment, train_fn: Callable | None
                                traces_per_task=cfg.traces_per_task, seed=cfg.seed, progress=cfg.progress))
         with open(metrics_path) as f:
             rows.append(row(variant, key, json.load(f)))
+        r = rows[-1]
+        print(f"[{experiment.name}] {variant.name}: success {r['successes']}/{r['episodes']}, "
+              f"trace error {r['trace_error_px']:.2f} px", flush=True)
         _save_table(root, experiment, header, rows)  # after every variant: a cut-short run keeps its rows
     _save_table(root, experiment, header, rows)
+    print(format_table(experiment, rows, header))
     with McapLogger(os.path.join(root, f"{experiment.name}.mcap")) as log:
         log.add_metadata("experiment", {"name": experiment.name, "question": experiment.question,
                                         "date": time.strftime("%Y-%m-%d %H:%M:%S"),

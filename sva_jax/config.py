@@ -203,7 +203,7 @@ def _tiny() -> TrainConfig:
         preset="tiny",
         log_every=2,
         checkpoint_every=5,
-        data=DataConfig(demos=2, valid=1, image_size=16, max_episode_steps=40, history=2, future=2, stride=2,
+        data=DataConfig(demos=2, valid=1, image_size=16, max_episode_steps=120, history=2, future=2, stride=2,
                         chunk=8, num_workers=1, prefetch=2),
         text=TextConfig.tiny(),
         vae=VAEConfig.tiny(),

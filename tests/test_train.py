@@ -181,6 +181,22 @@ def test_paper_preset_uses_libero10_actions_and_libero90_video():
         programs.data_files(dataclasses.replace(cfg, data=dataclasses.replace(everything, suite="tiny")))
 
 
+def test_dataset_is_regenerated_when_an_excluded_tasks_file_is_missing(data_dir, tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(trainer.generate_lib, "generate", lambda gcfg: calls.append(gcfg))
+    excluded = get_suite("tiny")[0].name
+    cfg = tiny_config(data_dir, str(tmp_path / "r"))
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, exclude_tasks=(excluded,)))
+    trainer.ensure_dataset(cfg)
+    assert calls == []  # every file there
+    partial = str(tmp_path / "partial")
+    shutil.copytree(data_dir, partial)
+    os.remove(programs.task_file(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=partial)),
+                                 excluded))
+    trainer.ensure_dataset(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=partial)))
+    assert [c.out for c in calls] == [partial]  # evaluation needs the excluded task's held-out demos
+
+
 def test_nan_loss_stops_with_last_good_checkpoint(data_dir, tmp_path, monkeypatch):
     cfg = tiny_config(data_dir, str(tmp_path / "nan"), stage="vae",
                       vae_stage=config_lib.StageConfig(steps=8, batch_size=4, lr=1e-3, warmup_steps=1))

@@ -17,13 +17,13 @@ finetune   dp, dp_tr    epsilon MSE on the action chunk                robot fil
 from __future__ import annotations
 
 import dataclasses
-import os
 from typing import Any, Callable
 
 import jax
 import numpy as np
 
 from sva_jax.config import TrainConfig
+from sva_jax.data import generate as generate_lib
 from sva_jax.data import windows
 from sva_jax.data.loader import Source
 from sva_jax.models import sva as sva_lib
@@ -60,6 +60,11 @@ def _expand(cfg: TrainConfig, field: str) -> set[str]:
     return out
 
 
+def task_file(cfg: TrainConfig, task: str) -> str:
+    """Where a task's demos live in the run's data folder."""
+    return generate_lib.task_path(cfg.data.resolved_dir(), task)
+
+
 def data_files(cfg: TrainConfig) -> DataFiles:
     """Robot files (actions train the policy) and video files: ``data.actionless_tasks`` (a task or a
     whole suite, e.g. "libero90" in the ``libero`` suite) plus ``data.extra_video``; ``data.exclude_tasks``
@@ -70,9 +75,8 @@ def data_files(cfg: TrainConfig) -> DataFiles:
     if not [n for n in names if n not in actionless]:
         raise ValueError(f"data.actionless_tasks / data.exclude_tasks leave no task of suite {d.suite!r} with "
                          "actions; the finetune stage needs tasks with actions")
-    path = lambda n: os.path.join(d.resolved_dir(), f"{n}_demo.hdf5")  # noqa: E731  (generate.task_path's layout)
-    robot = tuple(path(n) for n in names if n not in actionless)
-    video = tuple(path(n) for n in names if n in actionless) + tuple(d.extra_video)
+    robot = tuple(task_file(cfg, n) for n in names if n not in actionless)
+    video = tuple(task_file(cfg, n) for n in names if n in actionless) + tuple(d.extra_video)
     return DataFiles(robot, video)
 
 

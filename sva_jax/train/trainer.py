@@ -31,6 +31,7 @@ from sva_jax.data.loader import Loader, Source
 from sva_jax.logging.mcap_log import McapLogger
 from sva_jax.metrics import video as video_metrics
 from sva_jax.models import vae as vae_lib
+from sva_jax.suite import get_suite
 from sva_jax.train import checkpoint as ckpt_lib
 from sva_jax.train import optim, programs, sharding
 
@@ -98,9 +99,9 @@ def step_flops(lowered: Any) -> float | None:
 
 # ------------------------------------------------------------------------- data
 def ensure_dataset(cfg: TrainConfig) -> None:
-    """Generate the suite's demos with the scripted expert if the run's files are not all there."""
-    files = programs.data_files(cfg)
-    suite_files = [p for p in files.all if p not in cfg.data.extra_video]
+    """Generate the suite's demos with the scripted expert if any task's file is missing (excluded
+    tasks too: evaluation reads their held-out demos)."""
+    suite_files = [programs.task_file(cfg, t.name) for t in get_suite(cfg.data.suite)]
     if all(generate_lib.is_complete(p) for p in suite_files):
         return
     missing = [p for p in cfg.data.extra_video if not os.path.exists(p)]
