@@ -26,7 +26,7 @@ from sva_jax import config as config_lib
 from sva_jax.config import TrainConfig
 from sva_jax.eval.config import EvalConfig
 from sva_jax.logging import McapLogger
-from sva_jax.suite import SUITES, get_suite
+from sva_jax.suite import SUITES, task_names
 from sva_jax.train import checkpoint as ckpt_lib
 
 # Tasks whose actions no model sees, per suite (a suite name stands for its tasks). In `tiny` each
@@ -80,17 +80,6 @@ def variant_key(cfg: TrainConfig) -> str:
     if d.extra_video:
         parts.append(f"video{len(d.extra_video)}")
     return "-".join(parts)
-
-
-def _expand(suite: str, entries: tuple[str, ...]) -> tuple[str, ...]:
-    names = []
-    for e in entries:
-        names += [t.name for t in get_suite(e)] if e in SUITES else [e]
-    known = {t.name for t in get_suite(suite)}
-    unknown = sorted(set(names) - known)
-    if unknown:
-        raise ValueError(f"--unseen-tasks: {unknown} not in suite {suite!r}")
-    return tuple(names)
 
 
 def _trained(cfg: TrainConfig) -> bool:
@@ -169,7 +158,10 @@ def prepare(cfg: ExperimentConfig, experiment: Experiment) -> Plan:
     suite = base.data.suite
     if cfg.unseen_tasks is None and suite not in UNSEEN_TASKS:
         raise ValueError(f"suite {suite!r} has no default unseen tasks: pass --unseen-tasks")
-    unseen = _expand(suite, cfg.unseen_tasks if cfg.unseen_tasks is not None else UNSEEN_TASKS[suite])
+    try:
+        unseen = task_names(suite, cfg.unseen_tasks if cfg.unseen_tasks is not None else UNSEEN_TASKS[suite])
+    except ValueError as err:
+        raise ValueError(f"--unseen-tasks: {err}") from None
     names = {v.name for v in experiment.variants}
     unknown = sorted(set(cfg.variants) - names)
     if unknown:

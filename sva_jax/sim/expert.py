@@ -24,7 +24,7 @@ from sva_jax.sim import control as control_lib
 from sva_jax.sim import geometry
 from sva_jax.sim import scene as scene_lib
 from sva_jax.suite import categories
-from sva_jax.suite.task import Task
+from sva_jax.suite.task import Task, placements
 
 Array = Any
 
@@ -132,12 +132,8 @@ def row_slots(task: Task) -> dict[str, tuple[float, float, float]]:
     The row of :func:`sva_jax.suite.categories.row_slots`, in the target frame at the middle of
     its region's yaw range; the gripper yaw puts the jaw across the row. Objects alone on their
     target are absent (they go to its centre)."""
-    by_target: dict[str, list] = {}
-    for atom in task.goal:
-        if atom.predicate in ("On", "In"):
-            by_target.setdefault(atom.args[1], []).append(atom)
     out: dict[str, tuple[float, float, float]] = {}
-    for target, atoms in by_target.items():
+    for target, atoms in placements(task.goal).items():
         if len(atoms) < 2:
             continue
         t = task.entity(target)

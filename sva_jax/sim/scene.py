@@ -36,7 +36,7 @@ import numpy as np
 
 from sva_jax.sim import camera as camera_lib
 from sva_jax.suite import categories
-from sva_jax.suite.task import Entity, Task, TaskSpecError
+from sva_jax.suite.task import Entity, Task, TaskSpecError, placements
 
 TABLE_Z = 0.9  # table-top height in world coordinates
 TABLE_HALF = (0.45, 0.6)
@@ -177,13 +177,11 @@ def _add_goal_pairs(spec: mujoco.MjSpec, tasks: Sequence[Task]) -> None:
     done: set[tuple[str, str]] = set()
     shared: list[tuple[Entity, Entity]] = []
     for task in tasks:
-        by_target: dict[str, list[Entity]] = {}
         for atom in task.goal:
-            if atom.predicate not in ("On", "In"):
-                continue
-            _pair_parts(spec, task.entity(atom.args[0]), task.entity(atom.args[1]), done)
-            by_target.setdefault(atom.args[1], []).append(task.entity(atom.args[0]))
-        for objs in by_target.values():
+            if atom.predicate in ("On", "In"):
+                _pair_parts(spec, task.entity(atom.args[0]), task.entity(atom.args[1]), done)
+        for atoms in placements(task.goal).values():
+            objs = [task.entity(a.args[0]) for a in atoms]
             shared += [tuple(sorted((a, b), key=lambda e: e.name)) for k, a in enumerate(objs) for b in objs[k + 1:]]
     for a, b in shared:  # after every goal pair: scenes without shared targets keep their pairs as they were
         _pair_parts(spec, a, b, done)

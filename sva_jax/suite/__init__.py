@@ -23,6 +23,21 @@ def get_suite(name: str) -> tuple[Task, ...]:
     raise KeyError(f"unknown suite {name!r}; known: {list(SUITES)}")
 
 
+def task_names(suite: str, entries) -> tuple[str, ...]:
+    """Task names of ``suite`` for ``entries``, where an entry is a task name or a whole suite ("libero90"),
+    in order without repeats; ValueError lists the names that are not in ``suite``."""
+    names: list[str] = []
+    for entry in entries:
+        for name in ([t.name for t in get_suite(entry)] if entry in SUITES else [entry]):
+            if name not in names:
+                names.append(name)
+    known = [t.name for t in get_suite(suite)]
+    unknown = sorted(set(names) - set(known))
+    if unknown:
+        raise ValueError(f"{unknown} not in suite {suite!r}; known: {sorted(known)}")
+    return tuple(names)
+
+
 def scenes(tasks) -> dict[str, tuple[Task, ...]]:
     """Group tasks by scene (one MuJoCo model per scene)."""
     out: dict[str, list[Task]] = {}
@@ -31,4 +46,4 @@ def scenes(tasks) -> dict[str, tuple[Task, ...]]:
     return {k: tuple(v) for k, v in out.items()}
 
 
-__all__ = ["Atom", "Entity", "Region", "Task", "TaskSpecError", "SUITES", "get_suite", "scenes"]
+__all__ = ["Atom", "Entity", "Region", "Task", "TaskSpecError", "SUITES", "get_suite", "scenes", "task_names"]

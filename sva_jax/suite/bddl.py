@@ -36,7 +36,7 @@ import os
 import re
 
 from sva_jax.suite import categories
-from sva_jax.suite.task import Atom, Entity, Region, Task, TaskSpecError
+from sva_jax.suite.task import Atom, Entity, Region, Task, TaskSpecError, placements, region_distance
 
 
 class BDDLError(ValueError):
@@ -332,9 +332,8 @@ def _articulated_on(joint: categories.Joint) -> float:
 
 def _gap(a: Entity, b: Entity) -> float:
     """Closest distance between two regions minus the two bounding radii (< 0: may overlap)."""
-    dx = max(0.0, max(a.region.x[0], b.region.x[0]) - min(a.region.x[1], b.region.x[1]))
-    dy = max(0.0, max(a.region.y[0], b.region.y[0]) - min(a.region.y[1], b.region.y[1]))
-    return math.hypot(dx, dy) - categories.lookup(a.category).footprint_radius - categories.lookup(b.category).footprint_radius
+    radii = categories.lookup(a.category).footprint_radius + categories.lookup(b.category).footprint_radius
+    return region_distance(a, b) - radii
 
 
 def _scaled(e: Entity, s: float) -> Entity:
@@ -489,10 +488,7 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
             if joint is None or (joint.role == "knob") != (want == "knob"):
                 raise UnsupportedTask(file, ":goal", f"{text}: {args[0]} has no {want} in our proxy")
         goal.append(Atom(PREDICATE[pred], tuple(args)))
-    targets: dict[str, list[Atom]] = {}
-    for a in goal:
-        if a.predicate in ("On", "In"):
-            targets.setdefault(a.args[1], []).append(a)
+    targets = placements(goal)
     for target, atoms in targets.items():  # several objects, one target: they must fit side by side
         if len(atoms) < 2:
             continue

@@ -36,17 +36,7 @@ def files(suite: str) -> list[str]:
 
 def jaw_width(category: categories.ObjectCategory) -> float:
     """Widest horizontal extent of an object's colliding parts: what a centred top-down grasp must span."""
-    widths = []
-    for p in category.parts:
-        if not p.collide:
-            continue
-        if p.kind == "prism":
-            widths.append(2 * max(p.size[0], p.size[1]))
-        elif p.kind in ("box", "ellipsoid"):
-            widths.append(2 * max(p.size[0], p.size[1]))
-        else:  # sphere, capsule
-            widths.append(2 * p.size[0])
-    return max(widths)
+    return 2 * max(categories.half_extents(category))
 
 
 def expert_limit(task: Task) -> str | None:

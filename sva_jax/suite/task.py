@@ -92,6 +92,23 @@ class Task:
         raise KeyError(name)
 
 
+def placements(goal: tuple[Atom, ...] | list[Atom]) -> dict[str, list[Atom]]:
+    """The On / In atoms of a goal grouped by their target, in goal order (a target with several
+    objects holds them side by side: the scene pairs their contacts, the expert lays out the row)."""
+    out: dict[str, list[Atom]] = {}
+    for atom in goal:
+        if atom.predicate in ("On", "In"):
+            out.setdefault(atom.args[1], []).append(atom)
+    return out
+
+
+def region_distance(a: Entity, b: Entity) -> float:
+    """Closest distance between two entities' placement regions (0 where they overlap)."""
+    dx = max(0.0, max(a.region.x[0], b.region.x[0]) - min(a.region.x[1], b.region.x[1]))
+    dy = max(0.0, max(a.region.y[0], b.region.y[0]) - min(a.region.y[1], b.region.y[1]))
+    return math.hypot(dx, dy)
+
+
 def _check_range(task: str, field: str, lo_hi, limit: float | None) -> None:
     if len(lo_hi) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in lo_hi):
         raise TaskSpecError(task, field, f"expected a (low, high) pair of finite numbers, got {lo_hi!r}")
@@ -188,10 +205,9 @@ def _check_overlaps(task: Task) -> None:
             a, b = ents[i], ents[j]
             ra = categories.lookup(a.category).footprint_radius
             rb = categories.lookup(b.category).footprint_radius
-            dx = max(0.0, max(a.region.x[0], b.region.x[0]) - min(a.region.x[1], b.region.x[1]))
-            dy = max(0.0, max(a.region.y[0], b.region.y[0]) - min(a.region.y[1], b.region.y[1]))
-            if math.hypot(dx, dy) < ra + rb:
+            gap = region_distance(a, b)
+            if gap < ra + rb:
                 raise TaskSpecError(
                     task.name, f"{b.name}.region",
-                    f"placement region can overlap {a.name!r} (closest gap {math.hypot(dx, dy):.3f} m < {ra + rb:.3f} m)",
+                    f"placement region can overlap {a.name!r} (closest gap {gap:.3f} m < {ra + rb:.3f} m)",
                 )

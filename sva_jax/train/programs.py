@@ -30,7 +30,7 @@ from sva_jax.models import sva as sva_lib
 from sva_jax.models import vae as vae_lib
 from sva_jax.models.diffusion_policy import DiffusionPolicy
 from sva_jax.models.text import TextEncoder
-from sva_jax.suite import SUITES, get_suite
+from sva_jax.suite import get_suite, task_names
 
 Array = Any
 
@@ -49,15 +49,10 @@ class DataFiles:
 
 def _expand(cfg: TrainConfig, field: str) -> set[str]:
     """A task-list field of ``cfg.data`` with suite names expanded to their tasks, checked against the suite."""
-    d = cfg.data
-    names = {t.name for t in get_suite(d.suite)}
-    out = set()
-    for entry in getattr(d, field):
-        out |= {t.name for t in get_suite(entry)} if entry in SUITES else {entry}
-    unknown = sorted(out - names)
-    if unknown:
-        raise ValueError(f"data.{field}: {unknown} not in suite {d.suite!r}; known: {sorted(names)}")
-    return out
+    try:
+        return set(task_names(cfg.data.suite, getattr(cfg.data, field)))
+    except ValueError as err:
+        raise ValueError(f"data.{field}: {err}") from None
 
 
 def task_file(cfg: TrainConfig, task: str) -> str:
