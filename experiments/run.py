@@ -10,11 +10,13 @@ import tyro
 
 from experiments import actionless, steerability, trace_encoding
 from experiments.runner import ExperimentConfig, prepare, run
+from sva_jax import runtime
 
 EXPERIMENTS = {e.name: e for e in (steerability.EXPERIMENT, actionless.EXPERIMENT, trace_encoding.EXPERIMENT)}
 
 
 def main(argv=None) -> None:
+    runtime.configure()
     cfg = tyro.cli(ExperimentConfig, args=argv, prog="python -m experiments.run")
     experiment = EXPERIMENTS[cfg.experiment]
     try:

@@ -29,6 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
+from sva_jax import runtime
+
 
 @dataclasses.dataclass(frozen=True)
 class SimBench:
@@ -153,6 +155,7 @@ class ModelBench:
     train_steps: int = 20  # timed train steps (after 3 warm-up steps)
     latency_repeats: int = 20
     inference_steps: int = 100  # DDPM steps of the action (and video) diffusion at inference
+    latent_cache: bool = True  # SVA / UVA: history / future as cached VAE moments (False: encoded every step)
     seed: int = 0
     out: str | None = None
 
@@ -173,7 +176,7 @@ def bench_models(b: ModelBench) -> dict:
     from sva_jax.train import optim, programs, trainer
     from sva_jax.train import policy as policy_lib
 
-    cfg = config_lib.preset(b.preset, model=b.model)
+    cfg = config_lib.preset(b.preset, model=b.model, latent_cache=b.latent_cache)
     inf = {"num_inference_steps": b.inference_steps}
     cfg = dataclasses.replace(
         cfg,
@@ -198,11 +201,18 @@ def bench_models(b: ModelBench) -> dict:
         "has_actions": np.ones((n,), bool),
         "language_id": np.zeros((n,), np.int32),
     }
+    images = dict(fake)  # policy latency below: policies see images
+    if program.cached_latents:  # what the loader hands the step: posterior moments of each frame
+        lat = (cfg.vae.latent_size, cfg.vae.latent_size, 2 * cfg.vae.latent_channels)
+        fake["history"] = rng.normal(size=(n, d.history) + lat).astype(np.float32)
+        fake["future"] = rng.normal(size=(n, d.future) + lat).astype(np.float32)
     batch = jax.tree.map(jnp.asarray, program.model_inputs(fake))
     tx, lr = optim.optimizer(sc, cfg.optim), optim.schedule(sc, cfg.optim)
     params = program.init(key)
     state = trainer.init_state(params, tx)
-    step = jax.jit(trainer.make_train_step(program.loss, tx, lr, cfg.optim, key), donate_argnums=(0,))
+    train_step = trainer.make_train_step(program.loss, tx, lr, cfg.optim, key)
+    flops = trainer.step_flops(train_step, state, frozen, batch)
+    step = jax.jit(train_step, donate_argnums=(0,))
     t = time.perf_counter()
     lowered = step.lower(state, frozen, batch)
     compiled = lowered.compile()
@@ -215,12 +225,12 @@ def bench_models(b: ModelBench) -> dict:
         state, m = compiled(state, frozen, batch)
     jax.block_until_ready(m)
     step_s = (time.perf_counter() - t) / b.train_steps
-    flops = trainer.step_flops(lowered)
     peak = trainer.peak_flops(jax.devices()[0], cfg.bf16)
     n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(params)))
     results: dict = {
         "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
         "preset": b.preset, "model": b.model, "bf16": cfg.bf16, "params": n_params,
+        "latent_cache": program.cached_latents,
         "train": {"batch_size": n, "step_s": step_s, "samples_per_s": n / step_s, "compile_s": compile_s,
                   "flops_per_step": flops, "mfu": (flops / step_s / peak) if flops and peak else None,
                   "loss": float(m["loss"])},
@@ -230,7 +240,7 @@ def bench_models(b: ModelBench) -> dict:
     _write_json(b.out, results)
 
     ema = state["ema"]
-    one = jax.tree.map(lambda x: x[:1], batch)
+    one = jax.tree.map(lambda x: x[:1], {**batch, **jax.tree.map(jnp.asarray, program.model_inputs(images))})
     act, predict_video, _ = policy_lib._policy_fns(cfg, ema, frozen, meta)
     history = one["history"] if "history" in one else one["obs"]
     args = (history, one.get("trace"), one.get("lang"), key)
@@ -300,6 +310,7 @@ def main(argv: list[str] | None = None) -> None:
               file=sys.stderr)
         raise SystemExit(2)
     cls, fn = BENCHES[argv[0]]
+    runtime.configure()
     cfg = tyro.cli(cls, args=argv[1:], prog=f"python -m sva_jax.bench {argv[0]}")
     _write_json(cfg.out, fn(cfg))
 

@@ -95,6 +95,7 @@ class TrainConfig:
     seed: int = 0
     bf16: bool = False  # bfloat16 compute with float32 master weights (the gpu / paper presets turn it on)
     fsdp: bool = False  # shard parameters and optimizer state over the data axis (else replicated)
+    latent_cache: bool = True  # SVA / UVA after the VAE stage: encode every frame once (data/latents.py), not per step
     log_every: int = 10
     checkpoint_every: int = 500
     sample_every: int = 0  # log decoded sample images every N steps (0: only at the end of a stage)
@@ -243,8 +244,15 @@ def _demo() -> TrainConfig:
 
 
 def _gpu() -> TrainConfig:
-    return TrainConfig(preset="gpu", bf16=True, log_every=50, checkpoint_every=1000, sample_every=2000,
-                       data=DataConfig(num_workers=12, prefetch=8))
+    """One GPU session (experiments/gpu_session.sh): schedules sized so data, the three stages and the
+    held-out evaluation fit about 20 minutes of an H100 (BUILD_NOTES.md, "The gpu recipe")."""
+    return TrainConfig(
+        preset="gpu", bf16=True, log_every=50, checkpoint_every=1000, sample_every=0,
+        data=DataConfig(num_workers=12, prefetch=8),
+        vae_stage=StageConfig(steps=1000, batch_size=64, lr=2e-4, warmup_steps=100),
+        pretrain=StageConfig(steps=1000, batch_size=64, lr=2e-4, warmup_steps=100),
+        finetune=StageConfig(steps=5000, batch_size=64, lr=2e-4, warmup_steps=200),
+    )
 
 
 def _paper() -> TrainConfig:

@@ -24,6 +24,7 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
+from sva_jax import runtime
 from sva_jax.data import hdf5
 from sva_jax.sim import env as env_lib
 from sva_jax.sim import expert as expert_lib
@@ -45,6 +46,19 @@ class GenerateConfig:
     image_compression: str | None = "lzf"
     tasks: tuple[str, ...] = ()  # only these tasks of the suite (default: all)
     max_steps: int | None = None  # cap on episode length (default: each task's own limit)
+
+    def check(self) -> None:
+        """Flag combinations that cannot work (``generate`` calls it; the CLI turns it into exit 2)."""
+        if self.demos < 2:
+            raise ValueError(f"--demos must be >= 2 (train and valid demos per task), got {self.demos}")
+        if not 0 < self.valid < self.demos:
+            raise ValueError(f"--valid ({self.valid}) must be at least 1 and smaller than --demos ({self.demos})")
+        if self.image_size < 8:
+            raise ValueError(f"--image-size must be >= 8, got {self.image_size}")
+        if self.batch < 1 or self.max_attempts < 0:
+            raise ValueError(f"--batch must be >= 1 and --max-attempts >= 0, got {self.batch} and {self.max_attempts}")
+        if self.max_steps is not None and self.max_steps < 2:
+            raise ValueError(f"--max-steps must be >= 2 (a trace needs two steps), got {self.max_steps}")
 
 
 def task_path(out: str, task_name: str) -> str:
@@ -79,8 +93,7 @@ def _episodes_from(traj: dict, final, k: int) -> hdf5.Episode | None:
 
 def generate(cfg: GenerateConfig) -> dict:
     """Write the suite's datasets; returns counts (kept / failed per task) and throughput."""
-    if cfg.valid >= cfg.demos:
-        raise ValueError(f"--valid ({cfg.valid}) must be smaller than --demos ({cfg.demos})")
+    cfg.check()
     os.makedirs(cfg.out, exist_ok=True)
     tasks = get_suite(cfg.suite)
     if cfg.tasks:
@@ -161,7 +174,18 @@ def generate(cfg: GenerateConfig) -> dict:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    cfg = tyro.cli(GenerateConfig, args=argv, prog="python -m sva_jax.data.generate")
+    runtime.configure()
+    try:
+        cfg = tyro.cli(GenerateConfig, args=argv, prog="python -m sva_jax.data.generate")
+        cfg.check()
+        tasks = get_suite(cfg.suite)
+    except (ValueError, KeyError) as err:  # GenerateConfig.check, unknown suite
+        print(f"error: {err.args[0] if isinstance(err, KeyError) else err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    unknown = sorted(set(cfg.tasks) - {t.name for t in tasks})
+    if unknown:
+        print(f"error: --tasks: {unknown} not in suite {cfg.suite!r}; known: {[t.name for t in tasks]}", file=sys.stderr)
+        raise SystemExit(2)
     report = generate(cfg)
     for name, r in report["tasks"].items():
         print(f"{name:45s} {json.dumps(r)}")

@@ -54,7 +54,8 @@ class Loader:
     """Iterator of batches: dict of fixed-shape NumPy arrays, prefetched by background threads.
 
     Batch keys (B = batch_size): history (B,h',H,W,3), future (B,h,H,W,3),
-    trace (B,H,W,3) [float32 in [-1, 1], or uint8]; history_mask (B,h'),
+    trace (B,H,W,3) [float32 in [-1, 1], or uint8; with ``frame_latents`` history and
+    future are (B,frames,n,n,2C) float32 VAE moments]; history_mask (B,h'),
     future_mask (B,h), action_mask (B,chunk), has_actions (B,) bool;
     actions (B,chunk,7) float32 (normalized with ``action_stats``; exactly 0
     for actionless sources); language_id (B,) int32 into ``languages``;
@@ -72,6 +73,7 @@ class Loader:
         prefetch: int = 2,
         float_images: bool = True,
         load_images: bool = False,
+        frame_latents: Sequence[dict | None] | None = None,
     ):
         if not sources:
             raise ValueError("Loader needs at least one source")
@@ -80,6 +82,10 @@ class Loader:
         self.batch_size = int(batch_size)
         self.float_images = float_images
         self.prefetch = int(prefetch)
+        # Per source: demo -> cached VAE moments of its frames (history / future become latents), or None.
+        self.frame_latents = tuple(frame_latents) if frame_latents is not None else (None,) * len(self.sources)
+        if len(self.frame_latents) != len(self.sources):
+            raise ValueError(f"frame_latents has {len(self.frame_latents)} entries for {len(self.sources)} sources")
         self._datasets: list[hdf5.Dataset] = []
         try:
             for s in self.sources:
@@ -168,7 +174,7 @@ class Loader:
         rng = np.random.default_rng([self.seed, epoch, position, 1])
         window = windows.cut_window(
             self._datasets[source_id], self._demo_names[source_id][demo_index], int(t), self.spec, rng,
-            self.action_stats,
+            self.action_stats, self.frame_latents[source_id],
         )
         return source_id, window
 
@@ -199,7 +205,8 @@ class Loader:
         }
         if self.float_images:
             for key in ("history", "future", "trace"):
-                batch[key] = images_to_float(batch[key])
+                if batch[key].dtype == np.uint8:  # cached latents are floats already
+                    batch[key] = images_to_float(batch[key])
         return batch
 
     # -- the iterator

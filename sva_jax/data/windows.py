@@ -179,7 +179,7 @@ def stats_path(dataset_path: str | os.PathLike) -> str:
 class Window:
     """One training example; images uint8 (converted to [-1, 1] floats only when batched)."""
 
-    history: np.ndarray  # (h', H, W, 3) uint8, oldest first, last = current frame
+    history: np.ndarray  # (h', H, W, 3) uint8, oldest first, last = current frame (or (h', n, n, 2C) latents)
     history_mask: np.ndarray  # (h',) bool, False where the index was clamped to step 0
     future: np.ndarray  # (h, H, W, 3) uint8
     future_mask: np.ndarray  # (h,) bool, False where clamped to the last step
@@ -193,7 +193,8 @@ class Window:
     t: int
 
 
-def _resize(frames: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+def resize_frames(frames: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """uint8 frames (N, H, W, 3) -> (N, *hw, 3) by area interpolation (unchanged if already that size)."""
     if frames.shape[1:3] == tuple(hw):
         return frames
     return np.stack([cv2.resize(f, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) for f in frames])
@@ -206,14 +207,22 @@ def cut_window(
     spec: WindowSpec,
     rng: Any,
     action_stats: ActionStats | None = None,
+    frame_latents: dict[str, np.ndarray] | None = None,
 ) -> Window:
-    """The window of ``demo`` anchored at step ``t``; ``rng`` (see traces.make_rng) draws the trace span."""
+    """The window of ``demo`` anchored at step ``t``; ``rng`` (see traces.make_rng) draws the trace span.
+
+    ``frame_latents`` (demo -> per-frame VAE moments, :mod:`sva_jax.data.latents`): history and future
+    are taken from it instead of the file's images (same indices, same clamping).
+    """
     info = dataset.info
     record = dataset.demos[demo]
     num_steps = record.num_samples
     hw = tuple(spec.image_hw) if spec.image_hw is not None else info.image_hw
     hist, hist_ok, fut, fut_ok = frame_indices(t, num_steps, spec)
-    frames = _resize(dataset.frames(demo, np.concatenate([hist, fut])), hw)
+    if frame_latents is not None:
+        frames = frame_latents[demo][np.concatenate([hist, fut])]
+    else:
+        frames = resize_frames(dataset.frames(demo, np.concatenate([hist, fut])), hw)
 
     start, end = traces.sample_span(rng, t, num_steps, spec.history, spec.future, spec.stride, spec.trace_mode)
     source = f"{info.path}: data/{demo} steps {start}..{end}"

@@ -2,6 +2,7 @@
 
     python -m sva_jax.eval --traces held_out                     # latest run under runs/, 5 held-out traces x 3 seeds per task
     python -m sva_jax.eval --traces human --run-dir runs/RUN
+    python -m sva_jax.eval --traces train                        # the training demos' own traces and initial states
     python -m sva_jax.eval --traces drawings/ --run-dir runs/RUN # TASK.png / TASK_seed<K>.png
     python -m sva_jax.eval --policy expert --suite tiny --traces human --out runs/expert_eval/human
 
@@ -22,6 +23,7 @@ import jax
 import numpy as np
 import tyro
 
+from sva_jax import runtime
 from sva_jax.eval import episodes as episodes_lib
 from sva_jax.eval import outputs
 from sva_jax.eval.config import EvalConfig
@@ -101,12 +103,12 @@ def build_episodes(cfg: EvalConfig, suite: str, image_hw: tuple[int, int], data_
         raise EvalInputError(f"--suite: {err.args[0]}") from None
     tasks = episodes_lib.select_tasks(suite_tasks, cfg.tasks)
     names = {t.name for t in tasks}
-    if cfg.traces == "held_out":
+    if cfg.traces in episodes_lib.DEMO_TRACE_SETS:
         if data_dir is None:
-            raise EvalInputError("--traces held_out needs the held-out demos: pass --data-dir (the folder "
+            raise EvalInputError(f"--traces {cfg.traces} needs the demos: pass --data-dir (the folder "
                                  "python -m sva_jax.data.generate wrote)")
         return episodes_lib.held_out_episodes(data_dir, tasks, image_hw, per_task=cfg.traces_per_task or 5,
-                                              repeats=cfg.seeds)
+                                              repeats=cfg.seeds, split=episodes_lib.DEMO_TRACE_SETS[cfg.traces])
     if cfg.traces == "human":
         eps = episodes_lib.load_trace_json(episodes_lib.human_traces_path(suite), suite_tasks, image_hw)
     elif os.path.isdir(cfg.traces):
@@ -117,7 +119,7 @@ def build_episodes(cfg: EvalConfig, suite: str, image_hw: tuple[int, int], data_
             raise EvalInputError(f"{cfg.traces}: no such trace file (--traces)")
         eps = episodes_lib.load_trace_json(cfg.traces, suite_tasks, image_hw)
     else:
-        raise EvalInputError(f"--traces {cfg.traces!r}: not held_out, human, an existing .json file or a folder "
+        raise EvalInputError(f"--traces {cfg.traces!r}: not held_out, train, human, an existing .json file or a folder "
                              "of PNG drawings")
     eps = [e for e in eps if e.task in names]
     if not eps:
@@ -183,6 +185,7 @@ def run(cfg: EvalConfig, policy=None) -> tuple[EvalResults, str]:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
+    runtime.configure()
     try:
         cfg = tyro.cli(EvalConfig, args=argv, prog="python -m sva_jax.eval")
     except ValueError as err:  # EvalConfig.__post_init__

@@ -8,9 +8,9 @@ from typing import Literal
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    """``python -m sva_jax.eval --traces held_out|human|FILE.json|PNG_FOLDER [options]``."""
+    """``python -m sva_jax.eval --traces held_out|train|human|FILE.json|PNG_FOLDER [options]``."""
 
-    traces: str = "held_out"  # held_out (the run's mask/valid demos), human (built-in drawings), a .json file or a folder of TASK.png
+    traces: str = "held_out"  # held_out (the run's mask/valid demos), train (its mask/train demos), human (built-in drawings), a .json file or a folder of TASK.png
     policy: Literal["run", "expert"] = "run"  # run: the trained policy of --run-dir; expert: the scripted expert (needs --suite)
     run_dir: str | None = None  # training run folder; default: the latest run under --runs-root
     runs_root: str = "runs"
@@ -18,8 +18,8 @@ class EvalConfig:
     data_dir: str | None = None  # held-out demos ({task}_demo.hdf5); default: the run's data_dir
     out: str | None = None  # output folder; default RUN/eval/NAME, or runs/expert_eval/NAME for --policy expert
     tasks: tuple[str, ...] = ()  # only these tasks (default: the whole suite)
-    traces_per_task: int | None = None  # at most this many traces per task (held_out default: 5; files: all)
-    seeds: int = 3  # held_out: rollouts per held-out trace (they differ in policy sampling noise)
+    traces_per_task: int | None = None  # at most this many traces per task (held_out / train default: 5; files: all)
+    seeds: int = 3  # held_out / train: rollouts per demo trace (they differ in policy sampling noise)
     execute_steps: int = 8  # actions of each predicted chunk executed before replanning
     max_steps: int | None = None  # cap on every task's step limit (default: the task's own max_steps)
     image_size: int = 128  # --policy expert only: render size (a trained policy fixes its own)

@@ -53,9 +53,15 @@ class Episode:
     repeat: int = 0  # index among rollouts of the same trace (policy sampling differs)
 
 
+# Trace sets read from the run's demo files, and the filter key (split) each one takes its demos from:
+# held_out = demos no model trained on; train = the policy's own training demos (their traces and initial
+# states), which separates execution problems from generalization.
+DEMO_TRACE_SETS = {"held_out": "valid", "train": "train"}
+
+
 def trace_set_name(traces_arg: str) -> str:
-    """Output folder name of a trace set: held_out, human, or the file / folder stem."""
-    if traces_arg in ("held_out", "human"):
+    """Output folder name of a trace set: held_out, train, human, or the file / folder stem."""
+    if traces_arg in ("human", *DEMO_TRACE_SETS):
         return traces_arg
     return os.path.splitext(os.path.basename(os.path.normpath(traces_arg)))[0] or "traces"
 

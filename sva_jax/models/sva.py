@@ -245,9 +245,7 @@ class SVANet(nn.Module):
         if c.trace_mode == "channel":
             tr = jnp.broadcast_to(trace.reshape(b, 1, n_tok, ch), (b, t, n_tok, ch))
             hist = jnp.concatenate([hist, tr], axis=-1)
-        flat = t * n_tok
-        action_of_token = (np.arange(flat) * c.action_chunk) // flat
-        act = self.action_proj(actions)[:, action_of_token].reshape(b, t, n_tok, w)
+        act = _spread_actions(self.action_proj(actions), t * n_tok).reshape(b, t, n_tok, w)
         act = jnp.where(actions_visible[:, None, None, None], act, self.no_action_embed)
         tok = self.token_proj(jnp.concatenate([self.future_proj(fut), self.history_proj(hist), act], axis=-1))
         if c.trace_mode == "sequence":
@@ -291,6 +289,21 @@ class SVANet(nn.Module):
         t_a = jnp.zeros((cond.shape[0],), jnp.int32)
         eps_a = self.action_eps(batch["actions"].reshape(-1, c.action_dim), t_a, cond)
         return eps_v, eps_a
+
+
+def _spread_actions(embedded: Array, flat: int) -> Array:
+    """(B, chunk, W) action embeddings -> (B, flat, W): action j on the j-th 1/chunk of the token sequence.
+
+    A repeat when chunk divides ``flat`` (every preset), else a constant one-hot matmul. Either way no
+    gather with constant indices: its gradient, a scatter-add, was constant-folded by XLA for ~23 s of
+    the ``gpu`` train step's compile.
+    """
+    chunk = embedded.shape[1]
+    if flat % chunk == 0:
+        return jnp.repeat(embedded, flat // chunk, axis=1)
+    owner = (np.arange(flat) * chunk) // flat
+    one_hot = (owner[:, None] == np.arange(chunk)[None, :]).astype(np.float32)
+    return jnp.einsum("fa,baw->bfw", one_hot.astype(embedded.dtype), embedded)
 
 
 def _weighted_mean(values: Array, weights: Array) -> Array:
@@ -542,16 +555,24 @@ class SVA:
 
 
 def encode_window_images(
-    vae_params: Any, vae_cfg: vae_lib.VAEConfig, latent_scale: float, batch: dict[str, Array], key: Array | None = None
+    vae_params: Any, vae_cfg: vae_lib.VAEConfig, latent_scale: float, batch: dict[str, Array], key: Array | None = None,
+    cached: tuple[str, ...] = (),
 ) -> dict[str, Array]:
     """Image batch -> the latent batch contract: ``history``/``future`` (B, frames, H, W, 3) and
     ``trace`` (B, H, W, 3) in [-1, 1] become scaled VAE latents; other fields pass through.
 
     Uses the posterior mean, or posterior draws when key is given (UVA trains on draws).
+    Fields named in ``cached`` already hold the VAE's posterior moments (..., n, n, 2C) from the
+    latent cache (:mod:`sva_jax.data.latents`) and are only drawn from and scaled.
     """
+    from sva_jax.data import latents as latents_lib
+
     out = dict(batch)
     names = [n for n in ("history", "future", "trace") if n in batch]
     keys = [None] * len(names) if key is None else list(jax.random.split(key, len(names)))
     for name, k in zip(names, keys):
-        out[name] = vae_lib.encode_latents(vae_params, batch[name], vae_cfg, latent_scale, k)
+        if name in cached:
+            out[name] = latents_lib.draw(batch[name], k) * latent_scale
+        else:
+            out[name] = vae_lib.encode_latents(vae_params, batch[name], vae_cfg, latent_scale, k)
     return out

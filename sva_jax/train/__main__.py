@@ -42,8 +42,10 @@ def parse(argv: Sequence[str]) -> config_lib.TrainConfig:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from sva_jax import runtime
     from sva_jax.train import checkpoint, trainer
 
+    runtime.configure()
     cfg = parse(sys.argv[1:] if argv is None else argv)
     try:
         results = trainer.train(cfg)

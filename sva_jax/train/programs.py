@@ -90,6 +90,7 @@ class Program:
     sources: tuple[Source, ...]
     windows_per_batch: int  # loader batch size (VAE: frames come 8 to a window)
     tokens_per_sample: int  # sequence length, for tokens/s
+    cached_latents: bool = False  # history / future arrive as cached VAE moments (trainer builds the cache)
 
 
 def text_table(cfg: TrainConfig, languages: tuple[str, ...]) -> np.ndarray:
@@ -126,6 +127,7 @@ def build(cfg: TrainConfig, stage: str, files: DataFiles, languages: tuple[str, 
         scale = float(frozen_meta["latent_scale"])
         uses_trace = mcfg.trace_mode != "none"
         video_only = stage == "pretrain"
+        cached = ("history", "future") if cfg.latent_cache else ()
 
         def inputs(batch):
             out = {"history": batch["history"], "future": batch["future"], "actions": batch["actions"],
@@ -138,12 +140,12 @@ def build(cfg: TrainConfig, stage: str, files: DataFiles, languages: tuple[str, 
 
         def loss(params, frozen, batch, key):
             k_enc, k_mode, k_loss = jax.random.split(key, 3)
-            latents = sva_lib.encode_window_images(frozen["vae"], cfg.vae, scale, batch, k_enc)
+            latents = sva_lib.encode_window_images(frozen["vae"], cfg.vae, scale, batch, k_enc, cached)
             mode = sva_lib.MODE_VIDEO if video_only else jax.random.randint(k_mode, (), 0, len(sva_lib.MODES))
             return model.loss(params, latents, k_loss, mode)
 
         sources = _sources(files.all, True) if video_only else _sources(files.robot, None) + _sources(files.video, True)
-        return Program(stage, model.init, loss, inputs, sources, sc.batch_size, mcfg.seq_len)
+        return Program(stage, model.init, loss, inputs, sources, sc.batch_size, mcfg.seq_len, bool(cached))
 
     if stage != "finetune":
         raise ValueError(f"model {cfg.model!r} has no stage {stage!r}")

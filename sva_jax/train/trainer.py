@@ -27,12 +27,14 @@ from sva_jax import config as config_lib
 from sva_jax.config import STAGES, TrainConfig
 from sva_jax.data import generate as generate_lib
 from sva_jax.data import hdf5, windows
-from sva_jax.data.loader import Loader, Source
+from sva_jax.data import latents as latents_lib
+from sva_jax.data.loader import Loader, Source, images_to_float
 from sva_jax.logging.mcap_log import McapLogger
 from sva_jax.metrics import video as video_metrics
 from sva_jax.models import vae as vae_lib
 from sva_jax.suite import get_suite
 from sva_jax.train import checkpoint as ckpt_lib
+from sva_jax.train import flops as flops_lib
 from sva_jax.train import optim, programs, sharding
 
 Array = Any
@@ -81,20 +83,10 @@ def init_state(params: Any, tx: optax.GradientTransformation) -> dict:
     return {"params": params, "opt_state": tx.init(params), "ema": ema, "step": jnp.zeros((), jnp.int32)}
 
 
-def step_flops(lowered: Any) -> float | None:
-    """FLOPs of one step from XLA's cost analysis of the *lowered* (pre-optimization) HLO.
-
-    The compiled module is no good for this on GPU: matmuls become cuBLAS custom
-    calls there, which its cost analysis does not count.
-    """
-    try:
-        cost = lowered.cost_analysis()
-    except Exception:  # noqa: BLE001  (not every backend reports costs)
-        return None
-    if isinstance(cost, (list, tuple)):
-        cost = cost[0] if cost else None
-    flops = None if not cost else cost.get("flops")
-    return float(flops) if flops and flops > 0 else None
+def step_flops(step: Callable, *args) -> float | None:
+    """Model FLOPs (matmuls and convolutions, counted on the jaxpr: :mod:`sva_jax.train.flops`) of one step."""
+    flops = flops_lib.count_flops(step, *args)
+    return float(flops) if flops > 0 else None
 
 
 # ------------------------------------------------------------------------- data
@@ -225,6 +217,21 @@ def _frozen_for(ctx: StageContext, stage: str) -> tuple[Any, dict]:
     return {"vae": vae_params}, dict(done["meta"])
 
 
+def frame_latents(ctx: StageContext, program: programs.Program, frozen: Any) -> list[dict]:
+    """The latent cache of every source of ``program`` for the run's frozen VAE (encoded once, then reused)."""
+    cfg = ctx.cfg
+    hw = (cfg.data.image_size, cfg.data.image_size)
+    vae_params = jax.device_get(frozen["vae"])
+    key = latents_lib.fingerprint(vae_params, cfg.vae, hw)
+    encode = jax.jit(lambda p, x: jnp.concatenate(vae_lib.encode(p, images_to_float(x), cfg.vae), axis=-1))
+    paths = sorted({s.path for s in program.sources})
+    if jax.process_index() == 0:
+        latents_lib.ensure(paths, lambda x: encode(frozen["vae"], x), key, hw, progress=ctx.progress)
+    sharding.sync_hosts("latent cache")
+    by_path = dict(zip(paths, latents_lib.ensure(paths, None, key, hw, progress=False)))
+    return [by_path[s.path] for s in program.sources]
+
+
 def _initial_params(ctx: StageContext, stage: str, program: programs.Program, key: Array) -> Any:
     """Fresh parameters, or (finetune of a latent model) the pretrained EMA weights when pretraining ran."""
     if stage == "finetune" and ctx.cfg.uses_vae and ckpt_lib.stage_done(ctx.run_dir, "pretrain"):
@@ -254,8 +261,10 @@ def run_stage(ctx: StageContext, stage: str) -> dict:
     frozen = jax.device_put(frozen, frozen_sh)
 
     spec = programs.window_spec(cfg)
+    tables = frame_latents(ctx, program, frozen) if program.cached_latents else None
     loader = Loader(program.sources, spec, batch_size=batch_rows // n_proc, seed=_host_seed(cfg.seed, stage),
-                    action_stats=ctx.stats, num_workers=cfg.data.num_workers, prefetch=cfg.data.prefetch)
+                    action_stats=ctx.stats, num_workers=cfg.data.num_workers, prefetch=cfg.data.prefetch,
+                    frame_latents=tables)
     ckpts = ckpt_lib.StageCheckpoints(ctx.run_dir, stage, cfg.keep_checkpoints)
     try:
         start = ckpts.latest_step() or 0
@@ -264,8 +273,9 @@ def run_stage(ctx: StageContext, stage: str) -> dict:
             loader.set_state({**extra["loader"], "seed": loader.seed})
             print(f"{stage}: resumed at step {start} from {ckpts.directory}", file=sys.stderr)
 
+        train_step = make_train_step(program.loss, tx, lr, cfg.optim, stage_key)
         step_fn = jax.jit(
-            make_train_step(program.loss, tx, lr, cfg.optim, stage_key),
+            train_step,
             in_shardings=(state_sh, frozen_sh, sharding.batch_sharding(mesh)),
             out_shardings=(state_sh, sharding.replicated(mesh)),
             donate_argnums=(0,),
@@ -275,7 +285,7 @@ def run_stage(ctx: StageContext, stage: str) -> dict:
         lowered = step_fn.lower(state, frozen, first)
         compiled = lowered.compile()
         compile_s = time.perf_counter() - t0
-        flops = step_flops(lowered)
+        flops = step_flops(train_step, state, frozen, first)
         peak = peak_flops(jax.devices()[0], cfg.bf16)
 
         config_json = config_lib.to_json(cfg)

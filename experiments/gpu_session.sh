@@ -1,0 +1,76 @@
+#!/usr/bin/env bash
+# The `gpu` recipe on one GPU, end to end and resumable: demos -> SVA and DP-Tr training -> held-out evaluation.
+#
+#   bash experiments/gpu_session.sh            # every step not done yet; rerun after an interruption
+#   MODELS="sva dp_tr uva dp" bash experiments/gpu_session.sh
+#
+# Steps (each skipped when its output exists, so a chain of time-limited invocations converges):
+#   1. data:  python -m sva_jax.data.generate --suite tiny --demos 50 (128x128) into $DATA
+#   2. train: python -m sva_jax.train --preset gpu --model M for every M in $MODELS, concurrently on the one GPU
+#             (each process takes $MEM_FRACTION of its memory); every invocation stops itself after
+#             $TIME_LIMIT_S seconds with a checkpoint and the next one resumes it exactly (--resume)
+#   3. eval:  python -m sva_jax.eval --traces held_out (and --traces train: the policy's own training demos)
+#             for every trained model, concurrently
+# Logs go to $ROOT/logs; every eval's metrics.json is copied to $ROOT/results/$M-$TRACES.json.
+# JAX's persistent compilation cache (sva_jax/runtime.py) makes reruns skip compilation.
+# PRESET / DEMOS / VALID / IMAGE_SIZE / MAX_EPISODE_STEPS select another preset's data (the CPU test uses tiny).
+set -uo pipefail
+PRESET=${PRESET:-gpu}
+DEMOS=${DEMOS:-50}
+VALID=${VALID:-5}
+IMAGE_SIZE=${IMAGE_SIZE:-128}
+MAX_EPISODE_STEPS=${MAX_EPISODE_STEPS:-}
+ROOT=${ROOT:-runs/$PRESET-session}
+DATA=${DATA:-data/tiny-${IMAGE_SIZE}px-${DEMOS}demos}
+MODELS=${MODELS:-"sva dp_tr"}
+TIME_LIMIT_S=${TIME_LIMIT_S:-0}
+MEM_FRACTION=${MEM_FRACTION:-0.45}
+TRAIN_FLAGS=${TRAIN_FLAGS:-}
+EVAL_SETS=${EVAL_SETS:-"held_out train"}
+mkdir -p "$ROOT/logs" "$ROOT/results"
+export PYTHONUNBUFFERED=1
+stamp() { date +%H:%M:%S; }
+
+if [[ ! -f "$DATA/generate_report.json" ]]; then
+  echo "$(stamp) data: generating into $DATA"
+  python -m sva_jax.data.generate --suite tiny --demos "$DEMOS" --valid "$VALID" --image-size "$IMAGE_SIZE" \
+    --out "$DATA" ${MAX_EPISODE_STEPS:+--max-steps "$MAX_EPISODE_STEPS"} \
+    >"$ROOT/logs/generate.log" 2>&1 || { echo "$(stamp) data: FAILED (see $ROOT/logs/generate.log)"; exit 1; }
+  echo "$(stamp) data: done"
+fi
+
+train_one() {
+  local model=$1 run="$ROOT/$1" resume=()
+  [[ -f "$run/config.json" ]] && resume=(--resume)
+  [[ -f "$run/finetune/done.json" ]] && return 0
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$MEM_FRACTION python -m sva_jax.train --preset "$PRESET" --model "$model" \
+    --run-dir "$run" --data.data-dir "$DATA" --time-limit-s "$TIME_LIMIT_S" "${resume[@]}" $TRAIN_FLAGS \
+    >>"$ROOT/logs/train-$model.log" 2>&1
+}
+
+eval_one() {
+  local model=$1 traces=$2 run="$ROOT/$1"
+  [[ -f "$ROOT/results/$model-$traces.json" ]] && return 0
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$MEM_FRACTION python -m sva_jax.eval --run-dir "$run" --traces "$traces" \
+    --videos-per-task 0 --no-progress >>"$ROOT/logs/eval-$model-$traces.log" 2>&1 \
+    && cp "$run/eval/$traces/metrics.json" "$ROOT/results/$model-$traces.json"
+}
+
+echo "$(stamp) train: $MODELS"
+pids=()
+for m in $MODELS; do train_one "$m" & pids+=($!); done
+status=0
+for p in "${pids[@]}"; do wait "$p" || status=1; done
+for m in $MODELS; do
+  if [[ -f "$ROOT/$m/finetune/done.json" ]]; then echo "$(stamp) train $m: done"; else echo "$(stamp) train $m: not finished"; fi
+done
+[[ $status -eq 0 ]] || { echo "$(stamp) train: an invocation stopped early or failed; rerun to resume"; exit 1; }
+
+for traces in $EVAL_SETS; do
+  echo "$(stamp) eval: --traces $traces"
+  pids=()
+  for m in $MODELS; do eval_one "$m" "$traces" & pids+=($!); done
+  for p in "${pids[@]}"; do wait "$p" || status=1; done
+done
+echo "$(stamp) done (status $status); results in $ROOT/results"
+exit $status

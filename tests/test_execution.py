@@ -1,0 +1,280 @@
+"""The evaluator executes exactly what the training data means.
+
+A policy that replays a demo's own recorded actions through the evaluation
+harness must reproduce the demo: same success step, same end-effector path,
+and at every replanning step it must be shown the same history frames and
+history mask as the training window cut from that demo at that step. Also:
+``--traces train`` on the eval CLI path, argument errors of
+``python -m sva_jax.data.generate``, and ``sva_jax.runtime``.
+
+One tiny dataset (6 tasks x 2 demos, 16x16) is generated once and one MJX
+replanning step is compiled for the replay.
+"""
+
+import dataclasses
+import math
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sva_jax import runtime
+from sva_jax.data import generate, hdf5, loader, traces, windows
+from sva_jax.eval import EvalConfig, cli, harness
+from sva_jax.eval import episodes as episodes_lib
+from sva_jax.eval.policy import EvalPolicy
+from sva_jax.suite import get_suite
+
+HW = (16, 16)
+TASKS = get_suite("tiny")
+MAX_STEPS = 120
+EXECUTE = 4  # replan every 4 steps; with stride 2 the harness renders every gcd(4, 2) = 2 steps into a ring of 2
+SPEC = windows.WindowSpec(history=2, future=2, stride=2, chunk=8, image_hw=HW, trace_mode="fixed")
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("exec_data"))
+    # batch=3: the expert fails one bowl demo, and the replacement round (3 worlds) then reuses the compiled
+    # 3-world rollout instead of compiling a second shape (about half the generation time on 2 cores).
+    cfg = generate.GenerateConfig(suite="tiny", demos=2, valid=1, out=out, image_size=HW[0], batch=3,
+                                  max_steps=MAX_STEPS)
+    report = generate.generate(cfg)
+    assert all(report["tasks"][t.name]["kept"] == 2 for t in TASKS)
+    return out
+
+
+def _demo_record(data_dir, episode):
+    file, name = episode.trace_id.split(":")
+    with hdf5.read_dataset(os.path.join(data_dir, file)) as ds:
+        d = ds.demos[name]
+        return {"file": os.path.join(data_dir, file), "demo": name, "T": d.num_samples,
+                "actions": np.asarray(d.actions, np.float32), "ee_pixel": np.asarray(d.ee_pixel, np.float32),
+                "state0": np.asarray(d.states[0], np.float64)}
+
+
+@pytest.fixture(scope="module")
+def replay(data_dir):
+    """Each task's first train demo replayed through harness.evaluate; the policy inputs of every replan."""
+    eps = episodes_lib.held_out_episodes(data_dir, TASKS, HW, per_task=1, repeats=1, split="train")
+    demos = [_demo_record(data_dir, e) for e in eps]
+    length = math.ceil(MAX_STEPS / EXECUTE) * EXECUTE + SPEC.chunk  # every slice plan can ask for
+    table = jnp.asarray(np.stack([np.concatenate([d["actions"], np.repeat(d["actions"][-1:], length - d["T"], 0)])
+                                  for d in demos]))
+    seen = {}
+
+    def record(t, step, history, mask, trace):
+        seen[int(t)] = {"step": np.asarray(step), "history": np.asarray(history), "mask": np.asarray(mask),
+                        "trace": np.asarray(trace)}
+
+    def plan(env, carry, obs, key):
+        (r,) = carry
+        t = r * EXECUTE
+        chunk = jax.lax.dynamic_slice_in_dim(table, t, SPEC.chunk, axis=1)  # actions[t : t + chunk]
+        jax.debug.callback(record, t, obs.state.step, obs.history, obs.history_mask, obs.trace)
+        return (r + 1,), chunk
+
+    policy = EvalPolicy(name="replay", window=SPEC, uses_trace=True,
+                        embed_language=lambda langs: np.zeros((len(langs), 1), np.float32),
+                        init=lambda env, task_ids: (jnp.int32(0),), plan=plan,
+                        control=lambda env, carry, state, action: (carry, action))
+    cfg = EvalConfig(suite="tiny", videos_per_task=0, max_steps=MAX_STEPS, execute_steps=EXECUTE, progress=False)
+    results = harness.evaluate(policy, eps, cfg)
+    jax.effects_barrier()
+    return {"episodes": eps, "demos": demos, "results": results, "seen": seen}
+
+
+def _windows_and_inputs(replay):
+    """(t, world, window, eval inputs) for every replan step inside each demo."""
+    out = []
+    for t, inputs in sorted(replay["seen"].items()):
+        for b, d in enumerate(replay["demos"]):
+            if t < d["T"]:
+                out.append((t, b, d, inputs))
+    return out
+
+
+def _cut(d, t):
+    with hdf5.read_dataset(d["file"]) as ds:
+        return windows.cut_window(ds, d["demo"], t, SPEC, 0)
+
+
+def _equal_pixels(history_float, window_uint8):
+    """(H*W*h',) bool: the eval frame pixel (back to uint8) equals the training window's."""
+    back = np.rint((history_float + 1.0) * 127.5).astype(np.int32)
+    return (np.abs(back - window_uint8.astype(np.int32)).max(-1) == 0).ravel()
+
+
+# ----------------------------------------------------------------------------- (1) replay through the harness
+
+
+@pytest.mark.slow
+def test_replayed_demo_succeeds_at_its_own_length_along_its_recorded_path(replay):
+    results = replay["results"]
+    assert [r.trace_id for r in results.episodes] == [e.trace_id for e in replay["episodes"]]
+    assert sorted({r.task for r in results.episodes}) == sorted(t.name for t in TASKS)
+    for r, d in zip(results.episodes, replay["demos"]):
+        assert r.success, r.trace_id
+        assert r.steps == d["T"], (r.trace_id, r.steps, d["T"])  # success at the demo's last step, not before
+        assert r.path.shape == (d["T"] + 1, 2)
+        # path[k] = EE pixel after k steps = the demo's observation before action k.
+        np.testing.assert_allclose(r.path[: d["T"]], d["ee_pixel"], atol=0.05, err_msg=r.trace_id)
+        np.testing.assert_allclose(r.trace, d["ee_pixel"], atol=1e-6)  # same size: the trace is the whole track
+        assert r.trace_error < 0.05, (r.trace_id, r.trace_error)
+    assert results.metrics["success"]["overall"]["successes"] == len(results.episodes)
+
+
+@pytest.mark.slow
+def test_harness_replans_every_execute_steps_until_the_last_world_is_done(replay):
+    longest = max(d["T"] for d in replay["demos"])
+    replans = math.ceil(longest / EXECUTE)
+    assert replay["results"].timing["replans"] == replans  # stops once every world is done, not at MAX_STEPS
+    assert sorted(replay["seen"]) == [EXECUTE * r for r in range(replans)]
+    for t, b, d, inputs in _windows_and_inputs(replay):
+        assert int(inputs["step"][b]) == t  # the planner sees the state of step t (the chunk starts there)
+
+
+# ----------------------------------------------------------------------------- (2) policy inputs = training windows
+
+
+@pytest.mark.slow
+def test_eval_history_and_mask_match_the_training_window_at_each_replan(replay):
+    rows = _windows_and_inputs(replay)
+    assert len(rows) > len(replay["demos"]) * 5
+    assert any(not inputs["mask"][b].all() for t, b, d, inputs in rows)  # the pre-start padding is exercised
+    equal = []
+    for t, b, d, inputs in rows:
+        w = _cut(d, t)
+        h = inputs["history"][b]
+        assert h.shape == (SPEC.history, *HW, 3) and h.min() >= -1.0 and h.max() <= 1.0
+        np.testing.assert_array_equal(inputs["mask"][b], w.history_mask, err_msg=f"{d['demo']} t={t}")
+        mean_abs = float(np.abs(h - loader.images_to_float(w.history)).mean())
+        assert mean_abs < 0.01, (d["file"], t, mean_abs)
+        eq = _equal_pixels(h, w.history)
+        assert eq.mean() >= 0.98, (d["file"], t, eq.mean())  # physics replay may flip a pixel or two late on
+        equal.append(eq)
+    assert np.concatenate(equal).mean() >= 0.995
+
+
+@pytest.mark.slow
+def test_history_comparison_would_catch_a_one_step_offset(replay):
+    """Guard on the test above: at 16 px, frames one control step apart already differ beyond its tolerance."""
+    for shift in (-1, 1):
+        equal = []
+        for t, b, d, inputs in _windows_and_inputs(replay):
+            w = _cut(d, min(max(t + shift, 0), d["T"] - 1))
+            equal.append(_equal_pixels(inputs["history"][b], w.history))
+        assert np.concatenate(equal).mean() < 0.99, shift
+
+
+@pytest.mark.slow
+def test_eval_trace_is_the_whole_demo_track_rendered_as_training_renders_it(replay):
+    """The eval trace = the training trace image of a window whose span is the whole episode."""
+    images = []
+    for d in replay["demos"]:
+        # fixed span at t=0 with one history frame and T future frames 1 step apart = steps [0, T-1]
+        whole = dataclasses.replace(SPEC, history=1, future=d["T"], stride=1)
+        with hdf5.read_dataset(d["file"]) as ds:
+            w = windows.cut_window(ds, d["demo"], 0, whole, 0)
+        assert w.trace_span == (0, d["T"] - 1)
+        images.append(loader.images_to_float(w.trace))
+    assert len({img.tobytes() for img in images}) == len(images)  # every world has its own trace
+    for t, inputs in replay["seen"].items():
+        for b, expect in enumerate(images):
+            np.testing.assert_allclose(inputs["trace"][b], expect, atol=1e-5, err_msg=f"world {b} t={t}")
+
+
+# ----------------------------------------------------------------------------- (3) --traces train
+
+
+@pytest.mark.slow
+def test_traces_train_uses_the_training_demos_and_held_out_the_valid_ones(data_dir):
+    assert episodes_lib.trace_set_name("train") == "train"
+    assert episodes_lib.trace_set_name("held_out") == "held_out"
+    assert episodes_lib.trace_set_name("some/dir/mine.json") == "mine"
+    got = {}
+    for traces_arg, split in (("train", "train"), ("held_out", "valid")):
+        eps = cli.build_episodes(EvalConfig(traces=traces_arg, seeds=2), "tiny", HW, data_dir)
+        assert len(eps) == len(TASKS) * 2  # one demo per task in each split, two seeds each
+        assert [e.repeat for e in eps] == [0, 1] * len(TASKS)
+        for e in eps:
+            file, name = e.trace_id.split(":")
+            with hdf5.read_dataset(os.path.join(data_dir, file)) as ds:
+                assert name in ds.split(split) and ds.info.task_name == e.task
+                demo = ds.demos[name]
+                np.testing.assert_array_equal(e.init_state, np.asarray(demo.states[0], np.float64))
+                np.testing.assert_allclose(e.trace, demo.ee_pixel, atol=1e-6)
+        got[traces_arg] = eps
+    assert not {e.trace_id for e in got["train"]} & {e.trace_id for e in got["held_out"]}
+    for a, b in zip(got["train"], got["held_out"]):
+        assert a.task == b.task and not np.array_equal(a.init_state, b.init_state)
+
+
+# ----------------------------------------------------------------------------- (4) generate CLI argument errors
+
+
+def _quiet_env():
+    env = dict(os.environ, JAX_PLATFORMS="cpu", SVA_JAX_CACHE="0")
+    env["XLA_FLAGS"] = runtime.cpu_xla_flags(env.get("XLA_FLAGS", ""))
+    return env
+
+
+@pytest.mark.parametrize("args, names", [
+    (["--demos", "3"], ["--valid", "--demos"]),  # default --valid 5 is not < 3
+    (["--tasks", "no_such_task"], ["--tasks", "no_such_task"]),
+])
+def test_generate_cli_refuses_bad_arguments_with_one_error_line(tmp_path, args, names):
+    out = tmp_path / "never"
+    proc = subprocess.run([sys.executable, "-m", "sva_jax.data.generate", *args, "--out", str(out)],
+                          capture_output=True, text=True, env=_quiet_env(), cwd=REPO, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip() and "Failed to import" not in ln]
+    assert len(lines) == 1 and lines[0].startswith("error:"), proc.stderr
+    assert all(n in lines[0] for n in names), lines[0]
+    assert "Traceback" not in proc.stderr
+    assert not [ln for ln in proc.stdout.splitlines() if ln.strip() and "Failed to import" not in ln], proc.stdout
+    assert not out.exists()
+
+
+# ----------------------------------------------------------------------------- (5) runtime
+
+
+def test_cpu_xla_flags_adds_the_fusion_flag_unless_set_either_way():
+    assert runtime.cpu_xla_flags("") == "--xla_cpu_use_fusion_emitters=false"
+    assert runtime.cpu_xla_flags("--xla_dump_to=/tmp/d") == "--xla_dump_to=/tmp/d --xla_cpu_use_fusion_emitters=false"
+    assert runtime.cpu_xla_flags("--xla_cpu_use_fusion_emitters=true") == "--xla_cpu_use_fusion_emitters=true"
+    assert runtime.cpu_xla_flags("--xla_cpu_use_fusion_emitters=false") == "--xla_cpu_use_fusion_emitters=false"
+
+
+def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
+    for var in ("JAX_COMPILATION_CACHE_DIR", "XDG_CACHE_HOME", "SVA_JAX_CACHE"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert runtime.cache_dir() == os.path.join(str(tmp_path / "home"), ".cache", "sva_jax", "jax")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert runtime.cache_dir() == os.path.join(str(tmp_path / "xdg"), "sva_jax", "jax")
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "explicit"))
+    assert runtime.cache_dir() == str(tmp_path / "explicit")  # wins over XDG_CACHE_HOME
+    monkeypatch.setenv("SVA_JAX_CACHE", "1")
+    assert runtime.cache_dir() == str(tmp_path / "explicit")
+    monkeypatch.setenv("SVA_JAX_CACHE", "0")
+    assert runtime.cache_dir() is None  # off, even with an explicit folder
+
+
+def test_configure_sets_the_flag_and_the_cache_folder_before_jax_starts(tmp_path):
+    code = ("import os, jax; from sva_jax import runtime; runtime.configure(); runtime.configure(); "
+            "print(os.environ['XLA_FLAGS']); print(jax.config.jax_compilation_cache_dir)")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_dump_to=/nonexistent",
+               JAX_COMPILATION_CACHE_DIR=str(tmp_path / "cache"))
+    env.pop("SVA_JAX_CACHE", None)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=REPO,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    flags, folder = proc.stdout.splitlines()[-2:]
+    assert flags == "--xla_dump_to=/nonexistent --xla_cpu_use_fusion_emitters=false"  # added once, idempotent
+    assert folder == str(tmp_path / "cache")
