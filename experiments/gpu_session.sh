@@ -31,9 +31,19 @@ mkdir -p "$ROOT/logs" "$ROOT/results"
 export PYTHONUNBUFFERED=1
 stamp() { date +%H:%M:%S; }
 
+bench_models() {  # train-step benchmark with and without the latent cache, while the demos are generated
+  for c in latent-cache no-latent-cache; do
+    [[ -f "$ROOT/results/bench_models_$c.json" ]] && continue
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 python -m sva_jax.bench models --preset "$PRESET" --model sva "--$c" \
+      --out "$ROOT/results/bench_models_$c.json" >>"$ROOT/logs/bench.log" 2>&1
+  done
+}
+bench_pid=
+if [[ "${BENCH:-0}" == 1 ]]; then bench_models & bench_pid=$!; fi
+
 if [[ ! -f "$DATA/generate_report.json" ]]; then
   echo "$(stamp) data: generating into $DATA"
-  python -m sva_jax.data.generate --suite tiny --demos "$DEMOS" --valid "$VALID" --image-size "$IMAGE_SIZE" \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=${GEN_MEM_FRACTION:-0.6} python -m sva_jax.data.generate --suite tiny --demos "$DEMOS" --valid "$VALID" --image-size "$IMAGE_SIZE" \
     --out "$DATA" ${MAX_EPISODE_STEPS:+--max-steps "$MAX_EPISODE_STEPS"} \
     >"$ROOT/logs/generate.log" 2>&1 || { echo "$(stamp) data: FAILED (see $ROOT/logs/generate.log)"; exit 1; }
   echo "$(stamp) data: done"
@@ -56,21 +66,21 @@ eval_one() {
     && cp "$run/eval/$traces/metrics.json" "$ROOT/results/$model-$traces.json"
 }
 
-echo "$(stamp) train: $MODELS"
+run_model() {  # train, then evaluate on every trace set: each model's results arrive as soon as it is done
+  local m=$1
+  train_one "$m" || { echo "$(stamp) train $m: stopped early or failed (rerun to resume)"; return 1; }
+  echo "$(stamp) train $m: done"
+  for traces in $EVAL_SETS; do
+    eval_one "$m" "$traces" && echo "$(stamp) eval $m --traces $traces: done" \
+      || { echo "$(stamp) eval $m --traces $traces: FAILED"; return 1; }
+  done
+}
+
+[[ -n "$bench_pid" ]] && { wait "$bench_pid"; echo "$(stamp) bench: done"; }
+echo "$(stamp) models: $MODELS (concurrently)"
 pids=()
-for m in $MODELS; do train_one "$m" & pids+=($!); done
+for m in $MODELS; do run_model "$m" & pids+=($!); done
 status=0
 for p in "${pids[@]}"; do wait "$p" || status=1; done
-for m in $MODELS; do
-  if [[ -f "$ROOT/$m/finetune/done.json" ]]; then echo "$(stamp) train $m: done"; else echo "$(stamp) train $m: not finished"; fi
-done
-[[ $status -eq 0 ]] || { echo "$(stamp) train: an invocation stopped early or failed; rerun to resume"; exit 1; }
-
-for traces in $EVAL_SETS; do
-  echo "$(stamp) eval: --traces $traces"
-  pids=()
-  for m in $MODELS; do eval_one "$m" "$traces" & pids+=($!); done
-  for p in "${pids[@]}"; do wait "$p" || status=1; done
-done
 echo "$(stamp) done (status $status); results in $ROOT/results"
 exit $status

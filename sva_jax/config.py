@@ -249,9 +249,9 @@ def _gpu() -> TrainConfig:
     return TrainConfig(
         preset="gpu", bf16=True, log_every=50, checkpoint_every=1000, sample_every=0,
         data=DataConfig(num_workers=12, prefetch=8),
-        vae_stage=StageConfig(steps=1000, batch_size=64, lr=2e-4, warmup_steps=100),
-        pretrain=StageConfig(steps=1000, batch_size=64, lr=2e-4, warmup_steps=100),
-        finetune=StageConfig(steps=5000, batch_size=64, lr=2e-4, warmup_steps=200),
+        vae_stage=StageConfig(steps=800, batch_size=64, lr=2e-4, warmup_steps=100),
+        pretrain=StageConfig(steps=400, batch_size=64, lr=2e-4, warmup_steps=50),
+        finetune=StageConfig(steps=4000, batch_size=64, lr=2e-4, warmup_steps=200),
     )
 
 

@@ -7,8 +7,8 @@
 * JAX's persistent compilation cache is on, so a second invocation (a
   resumed training chunk, an evaluation after training) loads compiled
   programs instead of compiling them again: ``JAX_COMPILATION_CACHE_DIR`` if
-  set, else ``$XDG_CACHE_HOME/sva_jax/jax`` (``~/.cache/sva_jax/jax``).
-  ``SVA_JAX_CACHE=0`` turns it off.
+  set, else, where a GPU / TPU plugin is installed, ``$XDG_CACHE_HOME/sva_jax/jax``
+  (``~/.cache/sva_jax/jax``). ``SVA_JAX_CACHE=0`` turns it off.
 
 Both must happen before JAX creates its backends, i.e. before the first
 array is made; :func:`configure` is idempotent and is called by
@@ -30,13 +30,27 @@ def cpu_xla_flags(flags: str) -> str:
     return f"{flags} {CPU_FLAG}".strip()
 
 
+def _accelerator_plugin() -> bool:
+    """Whether a GPU / TPU build of jaxlib's PJRT plugins is installed (else JAX can only run on the CPU)."""
+    from importlib import metadata
+
+    names = {(d.metadata["Name"] or "").lower().replace("_", "-") for d in metadata.distributions()}
+    return any(n.startswith(("jax-cuda", "jax-rocm", "libtpu")) for n in names)
+
+
 def cache_dir() -> str | None:
-    """The persistent compilation cache folder, or None when turned off (``SVA_JAX_CACHE=0``)."""
+    """The persistent compilation cache folder, or None when turned off (``SVA_JAX_CACHE=0``).
+
+    On a CPU-only install the cache is used only when ``JAX_COMPILATION_CACHE_DIR`` is set: XLA:CPU
+    logs a scary (harmless) machine-feature error for every program it loads back.
+    """
     if os.environ.get("SVA_JAX_CACHE", "1") == "0":
         return None
     explicit = os.environ.get("JAX_COMPILATION_CACHE_DIR")
     if explicit:
         return explicit
+    if not _accelerator_plugin():
+        return None
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "sva_jax", "jax")
 

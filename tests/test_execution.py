@@ -255,6 +255,9 @@ def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
     for var in ("JAX_COMPILATION_CACHE_DIR", "XDG_CACHE_HOME", "SVA_JAX_CACHE"):
         monkeypatch.delenv(var, raising=False)
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    monkeypatch.setattr(runtime, "_accelerator_plugin", lambda: False)
+    assert runtime.cache_dir() is None  # CPU-only install: off unless a folder is given
+    monkeypatch.setattr(runtime, "_accelerator_plugin", lambda: True)
     assert runtime.cache_dir() == os.path.join(str(tmp_path / "home"), ".cache", "sva_jax", "jax")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert runtime.cache_dir() == os.path.join(str(tmp_path / "xdg"), "sva_jax", "jax")

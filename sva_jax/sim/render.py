@@ -70,6 +70,10 @@ class RenderConfig:
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)  # RGB in [0, 1]
     geom_groups: tuple[int, ...] = (0, 1, 2)  # visible geom groups (MuJoCo's default)
     max_depth: float = 10.0  # hits beyond this are misses; background depth value
+    # Write each geom type's (pixels x geoms) hit distances to memory before reducing them, instead of
+    # letting XLA fuse the intersection maths into the (min, argmin) reduction: on GPU that fusion is
+    # the renderer's slowest kernel to compile (experiments/render_compile.py measures both).
+    materialize_hits: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -490,10 +494,14 @@ class Renderer:
             n_l = tuple(planes[..., j] for j in range(3))
             n_w = _to_world(n_l, mat[:, None])  # elementwise, not a (TF32) dot
             c_w = planes[..., 3] + _dot(n_w, tuple(pos[:, None, j] for j in range(3)))
-            return _hit_mesh_world(o, d, jnp.stack([*n_w, c_w], axis=-1), want_face)
+            t, face = _hit_mesh_world(o, d, jnp.stack([*n_w, c_w], axis=-1), want_face)
+            if self.config.materialize_hits:
+                t, face = lax.optimization_barrier((t, face))
+            return t, face
         o_l = _to_local(o, pos, mat, is_point=True)
         d_l = _to_local(d, pos, mat, is_point=False)
-        return _HIT[grp.type](o_l, d_l, jnp.asarray(grp.size)), None
+        t = _HIT[grp.type](o_l, d_l, jnp.asarray(grp.size))
+        return (lax.optimization_barrier(t) if self.config.materialize_hits else t), None
 
     def _primary(self, o: Vec, d: Vec, xpos: Array, xmat: Array, max_depth: float):
         """Nearest hit per pixel: distance, hit flag, geom id (-1 none), world normal."""
