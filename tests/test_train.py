@@ -278,7 +278,8 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent(
     assert len(jax.devices()) == 4, jax.devices()
     out = {{}}
     for model in ("sva",):
-        cfg = tiny_config({data!r}, "unused", model=model)
+        # Images through the loader (no latent cache: it needs a trained VAE stage); sharding is the same.
+        cfg = tiny_config({data!r}, "unused", model=model, latent_cache=False)
         files = programs.data_files(cfg)
         stats, languages = trainer.dataset_facts(cfg, files, {tmp!r})
         meta = {{"latent_scale": 1.0}}

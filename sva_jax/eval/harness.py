@@ -125,7 +125,23 @@ def _history_layout(window, execute_steps: int) -> tuple[int, int, np.ndarray, n
     return g, ring, positions, offsets
 
 
+_REPLANS: dict = {}  # (env, id(policy), execute_steps, video worlds) -> (policy, (jitted replan, ring))
+
+
 def _make_replan(env, policy: EvalPolicy, execute_steps: int, video_worlds: np.ndarray):
+    """The jitted replanning step, reused for the same (env, policy, execute_steps, video worlds), so that
+    evaluating one policy again (the steering page, notebooks) hits JAX's compiled-program cache."""
+    key = (env, id(policy), int(execute_steps), tuple(np.asarray(video_worlds).tolist()))
+    hit = _REPLANS.get(key)
+    if hit is not None and hit[0] is policy:
+        return hit[1]
+    if len(_REPLANS) >= 8:
+        _REPLANS.pop(next(iter(_REPLANS)))
+    _REPLANS[key] = (policy, _build_replan(env, policy, execute_steps, video_worlds))
+    return _REPLANS[key][1]
+
+
+def _build_replan(env, policy: EvalPolicy, execute_steps: int, video_worlds: np.ndarray):
     g, ring, positions, offsets = _history_layout(policy.window, execute_steps)
     blocks = execute_steps // g
     has_video = len(video_worlds) > 0

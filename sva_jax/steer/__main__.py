@@ -1,0 +1,79 @@
+"""``python -m sva_jax.steer [--run-dir RUN] [--port 8765] [--host 127.0.0.1] [--suite tiny] [--image-size 128]``.
+
+Serves the steering page at http://HOST:PORT/ until Ctrl-C. Without
+``--run-dir`` it serves the scripted expert (it ignores the drawn trace).
+Bad flags or an unusable run print one ``error:`` line and exit with code 2.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+import sys
+from typing import Sequence
+
+
+def _tyro_error(text: str) -> str:
+    """tyro's boxed error message, as one line."""
+    lines = [re.sub(r"^[\s│╭╰─╮╯┃┏┗━]+|[\s│╭╰─╮╯┃┓┛━]+$", "", ln) for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln and not ln.lower().startswith("for full helptext") and set(ln) != {"─"}]
+    lines = [ln for ln in lines if ln.lower() not in ("unrecognized options", "parsing error", "required options",
+                                                       "invalid value", "value error")]
+    cut = [i for i, ln in enumerate(lines) if ln.lower().startswith("argument helptext")]
+    lines = lines[: cut[0]] if cut else lines
+    return "; ".join(lines[:3]) or "bad arguments (see --help)"
+
+
+def parse_args(argv: Sequence[str] | None = None):
+    """SteerConfig from the command line; any problem -> one ``error:`` line, exit 2."""
+    import tyro
+
+    from sva_jax.steer.service import SteerConfig
+
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return tyro.cli(SteerConfig, args=argv, prog="python -m sva_jax.steer")
+    except SystemExit as exit_:
+        if exit_.code in (0, None):  # --help
+            sys.stdout.write(err.getvalue())
+            raise
+        print(f"error: {_tyro_error(err.getvalue())}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except ValueError as e:  # SteerConfig.__post_init__
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    from sva_jax import runtime
+
+    runtime.configure()
+    cfg = parse_args(argv)
+
+    from sva_jax.eval.episodes import EvalInputError
+    from sva_jax.steer.server import make_server
+    from sva_jax.steer.service import SteerService
+
+    try:
+        service = SteerService(cfg)
+        server = make_server(service, verbose=True)
+    except (EvalInputError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    service.start()
+    host, port = server.server_address[:2]
+    print(f"steering {service.policy.name} on suite {service.suite!r}: http://{host}:{port}/  (Ctrl-C stops)",
+          flush=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+        service.close()
+
+
+if __name__ == "__main__":
+    main()
