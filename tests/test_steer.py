@@ -201,7 +201,11 @@ def _chromium():
     pytest.importorskip("selenium", reason="selenium is not installed (pip install selenium)")
     names = ("chromium", "chromedriver")
     if not all(shutil.which(n) for n in names) and shutil.which("apt-get") and os.geteuid() == 0:
-        subprocess.run(["apt-get", "install", "-y", "chromium", "chromium-driver"], capture_output=True, timeout=600)
+        # A fresh machine's package lists are empty: update them first.
+        env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
+        subprocess.run(["apt-get", "update"], capture_output=True, timeout=600, env=env)
+        subprocess.run(["apt-get", "install", "-y", "chromium", "chromium-driver"], capture_output=True, timeout=900,
+                       env=env)
     found = [shutil.which(n) for n in names]
     if not all(found):
         pytest.skip("Debian's chromium and chromium-driver are not installed and cannot be installed here")
