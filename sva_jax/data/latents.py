@@ -31,6 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sva_jax.data import hdf5, traces, windows
+from sva_jax.models import vae as vae_lib
 
 Array = Any
 FORMAT = "sva_jax.latents/1"
@@ -55,9 +56,7 @@ def cache_path(data_path: str, key: str) -> str:
 def draw(moments: Array, key: Array | None) -> Array:
     """Posterior moments (..., 2C) -> a latent (..., C): the mean, or a reparameterized draw with ``key``."""
     mean, logvar = jnp.split(jnp.asarray(moments, jnp.float32), 2, axis=-1)
-    if key is None:
-        return mean
-    return mean + jnp.exp(0.5 * logvar) * jax.random.normal(key, mean.shape, mean.dtype)
+    return mean if key is None else vae_lib.sample(key, mean, logvar)
 
 
 def load(path: str) -> dict[str, np.ndarray]:

@@ -225,10 +225,13 @@ def frame_latents(ctx: StageContext, program: programs.Program, frozen: Any) -> 
     key = latents_lib.fingerprint(vae_params, cfg.vae, hw)
     encode = jax.jit(lambda p, x: jnp.concatenate(vae_lib.encode(p, images_to_float(x), cfg.vae), axis=-1))
     paths = sorted({s.path for s in program.sources})
-    if jax.process_index() == 0:
-        latents_lib.ensure(paths, lambda x: encode(frozen["vae"], x), key, hw, progress=ctx.progress)
+    tables = None
+    if jax.process_index() == 0:  # one host writes the cache; the others read it once it exists
+        tables = latents_lib.ensure(paths, lambda x: encode(frozen["vae"], x), key, hw, progress=ctx.progress)
     sharding.sync_hosts("latent cache")
-    by_path = dict(zip(paths, latents_lib.ensure(paths, None, key, hw, progress=False)))
+    if tables is None:
+        tables = [latents_lib.load(latents_lib.cache_path(p, key)) for p in paths]
+    by_path = dict(zip(paths, tables))
     return [by_path[s.path] for s in program.sources]
 
 
