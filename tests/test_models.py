@@ -6,6 +6,7 @@ value-and-gradient function per trace mode, with gradients to the batch
 too, so "this input cannot influence the loss" is checked as an exact zero.
 """
 
+import dataclasses
 import functools
 import types
 
@@ -125,6 +126,35 @@ def test_sva_mode_can_differ_per_sample():
     _, m, _, g = run_loss(s, per_sample)
     assert m["video_loss"] > 0 and m["action_loss"] > 0
     assert max_abs(g["actions"][: BATCH // 2]) > 0 and max_abs(g["actions"][BATCH // 2 :]) == 0.0
+
+
+def test_sva_losses_split_by_mode_add_up():
+    """Each window's loss is reported under its own mode; the overall losses are the count-weighted means."""
+    s = sva_setup("channel")
+    modes = np.array([MODE_POLICY, MODE_POLICY, MODE_FULL, MODE_INVERSE, MODE_VIDEO, MODE_DYNAMICS, MODE_FULL, MODE_VIDEO])
+    _, m, _, _ = run_loss(s, modes)
+    action = {k: int(np.sum(modes == sva_lib.MODES.index(k))) for k in ("policy", "inverse", "full")}
+    assert m["action_loss"] == pytest.approx(
+        sum(n * m[f"action_loss/{k}"] for k, n in action.items()) / sum(action.values()), rel=1e-5)
+    assert all(m[f"action_loss/{k}"] > 0 for k, n in action.items() if n)
+    # Video-loss weights are masked tokens, so only modes present in the batch report a loss.
+    for k in ("video", "dynamics", "full"):
+        assert (m[f"video_loss/{k}"] > 0) == bool(np.any(modes == sva_lib.MODES.index(k))), k
+    _, m, _, _ = run_loss(s, MODE_POLICY)
+    assert m["action_loss/policy"] == pytest.approx(m["action_loss"]) and m["action_loss/full"] == 0.0
+
+
+def test_sva_mode_weights_set_how_often_each_mode_is_drawn():
+    model = sva_setup("channel").model
+    modes = np.asarray(model.sample_modes(jax.random.PRNGKey(0), 20_000))
+    assert np.abs(np.bincount(modes, minlength=5) / modes.size - 0.2).max() < 0.015
+    assert np.array_equal(modes, np.asarray(model.sample_modes(jax.random.PRNGKey(0), 20_000)))
+    only = sva_lib.SVA(dataclasses.replace(model.cfg, mode_weights=(0, 0, 3, 1, 0)))
+    drawn = np.bincount(np.asarray(only.sample_modes(jax.random.PRNGKey(1), 20_000)), minlength=5) / 20_000
+    assert drawn[[MODE_VIDEO, MODE_DYNAMICS, MODE_FULL]].sum() == 0.0 and abs(drawn[MODE_POLICY] - 0.75) < 0.015
+    for bad in [(1, 1, 1, 1), (1, 1, -1, 1, 1), (0, 0, 0, 0, 0)]:
+        with pytest.raises(ValueError, match="mode_weights"):
+            sva_lib.SVAConfig.tiny(mode_weights=bad)
 
 
 @pytest.mark.parametrize("mode", [MODE_DYNAMICS, MODE_POLICY, MODE_INVERSE, MODE_FULL])

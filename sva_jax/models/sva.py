@@ -111,6 +111,7 @@ class SVAConfig:
     mask_ratio_loc: float = 1.0
     mask_ratio_scale: float = 0.25
     action_loss_weight: float = 1.0  # loss = video + weight * action (UVA: 1:1)
+    mode_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0)  # finetune: P(mode) of each window, in MODES order
     num_video_iters: int = 8  # MaskGIT iterations of predict_video_and_actions (<= n*n)
     video_temperature: float = 0.95  # scales the per-step noise of video sampling
     action_temperature: float = 1.0
@@ -137,6 +138,10 @@ class SVAConfig:
             raise ValueError("SVAConfig.cfg_scale != 1 needs use_lang=True (guidance is on language)")
         if not 0.0 < self.mask_ratio_min <= self.mask_ratio_max <= 1.0:
             raise ValueError("SVAConfig needs 0 < mask_ratio_min <= mask_ratio_max <= 1")
+        w = self.mode_weights
+        if len(w) != len(MODES) or min(w) < 0 or sum(w) <= 0:
+            raise ValueError(f"SVAConfig.mode_weights needs {len(MODES)} weights >= 0 (for {MODES}) "
+                             f"with a positive sum, got {tuple(w)}")
 
     @property
     def n_tokens(self) -> int:
@@ -371,6 +376,11 @@ class SVA:
         hi = (c.mask_ratio_max - c.mask_ratio_loc) / c.mask_ratio_scale
         return c.mask_ratio_loc + c.mask_ratio_scale * jax.random.truncated_normal(key, lo, hi)
 
+    def sample_modes(self, key: Array, batch: int) -> Array:
+        """(batch,) int32 training modes, one per window, drawn with ``cfg.mode_weights``."""
+        w = jnp.asarray(self.cfg.mode_weights, jnp.float32)
+        return jax.random.choice(key, len(MODES), (batch,), p=w / jnp.sum(w)).astype(jnp.int32)
+
     def random_future_mask(self, key: Array, batch: int) -> Array:
         """(B, N) bool: ceil(ratio * N) spatial tokens hidden, a random token order per sample."""
         k_ratio, k_order = jax.random.split(key)
@@ -450,6 +460,13 @@ class SVA:
             "action_loss": action_loss,
             "masked_fraction": jnp.mean(future_mask.astype(jnp.float32)),
         }
+        # The same losses split by mode (0 when no window of the batch is in that mode).
+        per_window = lambda w, n: jnp.repeat(jnp.repeat(w, n), mul)  # noqa: E731  (B,) -> the loss's layout
+        for m in (MODE_VIDEO, MODE_DYNAMICS, MODE_FULL):
+            w = per_window(mode == m, c.n_future * c.n_tokens) * jnp.repeat(video_w, mul)
+            metrics[f"video_loss/{MODES[m]}"] = _weighted_mean(per_token, w)
+        for m in (MODE_POLICY, MODE_INVERSE, MODE_FULL):
+            metrics[f"action_loss/{MODES[m]}"] = _weighted_mean(per_action, per_window(mode == m, c.action_chunk))
         return total, metrics
 
     # --------------------------------------------------------------- inference

@@ -8,8 +8,9 @@ stage      models       loss                                           data
 =========  ===========  =============================================  ==========================
 vae        sva, uva     KL-VAE reconstruction + KL on single frames    every file, train split
 pretrain   sva, uva     video mode only (actionless + robot videos)    every file, as video only
-finetune   sva, uva     one of the five modes per step, uniformly;     robot files with actions,
-                        actionless windows always video                actionless files as video
+finetune   sva, uva     one of the five modes per window, drawn with   robot files with actions,
+                        SVAConfig.mode_weights; actionless windows     actionless files as video
+                        always video
 finetune   dp, dp_tr    epsilon MSE on the action chunk                robot files only
 =========  ===========  =============================================  ==========================
 """
@@ -141,7 +142,8 @@ def build(cfg: TrainConfig, stage: str, files: DataFiles, languages: tuple[str, 
         def loss(params, frozen, batch, key):
             k_enc, k_mode, k_loss = jax.random.split(key, 3)
             latents = sva_lib.encode_window_images(frozen["vae"], cfg.vae, scale, batch, k_enc, cached)
-            mode = sva_lib.MODE_VIDEO if video_only else jax.random.randint(k_mode, (), 0, len(sva_lib.MODES))
+            b = batch["history"].shape[0]
+            mode = sva_lib.MODE_VIDEO if video_only else model.sample_modes(k_mode, b)
             return model.loss(params, latents, k_loss, mode)
 
         sources = _sources(files.all, True) if video_only else _sources(files.robot, None) + _sources(files.video, True)
