@@ -22,6 +22,8 @@ from sva_jax.sim import scene as scene_lib
 
 Array = Any
 
+ACTION_SIZE = 7  # (dx, dy, dz, drx, dry, drz, gripper)
+
 
 @dataclasses.dataclass(frozen=True)
 class ControlConfig:

@@ -221,6 +221,16 @@ class TabletopEnv:
             obs["agentview_rgb"] = self.render(data)
         return obs
 
+    def object_poses(self, data) -> Array:
+        """(n_obj, 7) position and (w, x, y, z) quaternion of every object of the scene (parked ones too)."""
+        if not len(self._obj_qadr):
+            return jnp.zeros((0, 7), data.qpos.dtype)
+        return data.qpos[self._obj_qadr[:, None] + np.arange(7)[None, :]]
+
+    def fixture_joints(self, data) -> Array:
+        """(n_art,) articulation values (drawer openings, knob angles) in ``self.articulated`` order."""
+        return data.qpos[self._art_qadr]
+
     def render(self, data) -> Array:
         """Agentview RGB (H, W, 3) uint8 of one world."""
         if self.renderer is None:
