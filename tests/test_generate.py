@@ -1,5 +1,8 @@
-"""Expert demonstrations -> LIBERO-schema files, read back by the reader."""
+"""Expert demonstrations -> LIBERO-schema files, read back by the reader; data it did not write is kept."""
 
+import contextlib
+import io
+import json
 import os
 
 import numpy as np
@@ -13,16 +16,25 @@ TASKS = ("open_the_drawer_of_the_cabinet", "turn_on_the_stove")
 
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory):
+    """One generation into a folder that an interrupted earlier run left: its manifest marks the first
+    task's file as being written, and that file is truncated."""
     out = str(tmp_path_factory.mktemp("gen"))
+    unfinished = generate.task_path(out, TASKS[0])
+    _truncated_file(unfinished)
+    _manifest(out, {os.path.basename(unfinished): "writing"})
     cfg = generate.GenerateConfig(suite="tiny", demos=3, valid=1, out=out, image_size=24, batch=6, tasks=TASKS,
                                   max_steps=45, max_attempts=1)
-    return cfg, generate.generate(cfg)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        report = generate.generate(cfg)
+    return cfg, report, err.getvalue()
 
 
 @pytest.mark.slow
 def test_generated_files_follow_the_schema(generated):
-    cfg, report = generated
+    cfg, report, _ = generated
     assert report["demos"] == 6 and report["frames"] > 0
+    assert generate.read_manifest(cfg.out) == {os.path.basename(generate.task_path(cfg.out, n)): "done" for n in TASKS}
     for name in TASKS:
         assert report["tasks"][name]["kept"] == 3
         path = generate.task_path(cfg.out, name)
@@ -42,7 +54,7 @@ def test_generated_files_follow_the_schema(generated):
 
 @pytest.mark.slow
 def test_rerun_skips_complete_files(generated):
-    cfg, _ = generated
+    cfg, _, _ = generated
     mtimes = {n: os.path.getmtime(generate.task_path(cfg.out, n)) for n in TASKS}
     report = generate.generate(cfg)
     assert all(report["tasks"][n] == {"skipped": "complete file exists"} for n in TASKS)
@@ -54,3 +66,81 @@ def test_bad_arguments_are_refused(tmp_path):
         generate.generate(generate.GenerateConfig(demos=2, valid=2, out=str(tmp_path)))
     with pytest.raises(ValueError, match="not in suite"):
         generate.generate(generate.GenerateConfig(demos=3, valid=1, out=str(tmp_path), tasks=("fly",)))
+
+
+def _truncated_file(path: str) -> bytes:
+    """A LIBERO-schema file cut to half its length (as a crash or a failed copy leaves it); returns its bytes."""
+    hdf5.write_episodes(path, [hdf5.synthetic_episode(12, (8, 8))], hdf5.DatasetAttrs("a task", "a_task"))
+    with open(path, "rb") as f:
+        data = f.read()[: os.path.getsize(path) // 2]
+    with open(path, "wb") as f:
+        f.write(data)
+    return data
+
+
+def _manifest(folder: str, files: dict) -> None:
+    with open(os.path.join(folder, generate.MANIFEST), "w") as f:
+        json.dump({"format": generate.MANIFEST_FORMAT, "files": files}, f)
+
+
+def test_unreadable_file_it_did_not_write_is_named_and_kept(tmp_path, capsys):
+    out = str(tmp_path / "mine")
+    os.makedirs(out)
+    path = generate.task_path(out, TASKS[0])
+    before = _truncated_file(path)
+    argv = ["--suite", "tiny", "--out", out, "--demos", "3", "--valid", "1", "--tasks", TASKS[0]]
+    with pytest.raises(SystemExit) as exit_info:
+        generate.main(argv)
+    assert exit_info.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {path}: ") and "not made by the generator" in lines[0]
+    with open(path, "rb") as f:
+        assert f.read() == before
+    assert sorted(os.listdir(out)) == [os.path.basename(path)]  # nothing else written either
+
+
+@pytest.mark.parametrize("entry, reason", [("done", "changed since"), (None, "does not list it")])
+def test_unreadable_file_in_a_generated_folder_is_refused_unless_unfinished(tmp_path, entry, reason):
+    out = str(tmp_path)
+    path = generate.task_path(out, TASKS[0])
+    _truncated_file(path)
+    _manifest(out, {} if entry is None else {os.path.basename(path): entry})
+    with pytest.raises(generate.DataFolderError, match=reason) as err:
+        generate.pending(out, TASKS)
+    assert str(err.value).startswith(f"{path}: ")
+    _manifest(out, {os.path.basename(path): "writing"})
+    todo = generate.pending(out, TASKS)
+    assert set(todo) == set(TASKS) and todo[TASKS[1]] is None and todo[TASKS[0]].startswith(f"{path}: ")
+
+
+def test_unreadable_manifest_is_refused(tmp_path):
+    with open(tmp_path / generate.MANIFEST, "w") as f:
+        f.write("{not json")
+    with pytest.raises(generate.DataFolderError, match=generate.MANIFEST):
+        generate.pending(str(tmp_path), TASKS)
+
+
+def test_trainer_refuses_an_unreadable_file_before_making_its_run_folder(tmp_path, capsys):
+    from sva_jax.train.__main__ import main as train_main
+
+    data = tmp_path / "data"
+    data.mkdir()
+    path = generate.task_path(str(data), TASKS[0])
+    before = _truncated_file(path)
+    run_dir = tmp_path / "run"
+    assert train_main(["--preset", "tiny", "--data.data-dir", str(data), "--run-dir", str(run_dir)]) == 2
+    err = capsys.readouterr().err
+    assert f"error: {path}: " in err and "it is not overwritten" in err
+    with open(path, "rb") as f:
+        assert f.read() == before
+    assert not run_dir.exists()
+
+
+@pytest.mark.slow
+def test_its_own_unfinished_file_is_generated_again_with_a_message(generated):
+    cfg, report, err = generated
+    path = generate.task_path(cfg.out, TASKS[0])
+    assert f"{path}: unfinished output of an earlier generator run ({path}: not a readable HDF5 file" in err
+    assert report["tasks"][TASKS[0]]["regenerated"].startswith(f"{path}: ")
+    assert "regenerated" not in report["tasks"][TASKS[1]]  # it had no file
+    assert generate.is_complete(path)

@@ -7,6 +7,13 @@ demos, in chunks of ``--batch`` worlds); an episode is cut at the step where
 its goal first holds, and failed episodes are dropped and counted, never
 written. Files are written atomically; rerunning skips tasks whose file is
 complete, so an interrupted run resumes where it stopped.
+
+Data the generator did not write is never replaced. A folder the generator
+creates (absent or empty when it starts) gets a manifest, ``sva_generate.json``,
+that marks each task file ``writing`` before it is written and ``done`` after.
+An existing task file that cannot be read is generated again only if that
+manifest says it is the generator's own unfinished output; any other
+unreadable file raises :class:`DataFolderError` naming it (exit 2 in the CLIs).
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from tqdm import tqdm
 
 from sva_jax import runtime
 from sva_jax.data import hdf5
+from sva_jax.data import traces
 from sva_jax.sim import env as env_lib
 from sva_jax.sim import expert as expert_lib
 from sva_jax.sim import rollout
@@ -65,15 +73,77 @@ def task_path(out: str, task_name: str) -> str:
     return os.path.join(out, f"{task_name}_demo.hdf5")
 
 
-def is_complete(path: str) -> bool:
-    """A file the reader accepts (written to the end): skip it on rerun."""
-    if not os.path.exists(path):
-        return False
+MANIFEST = "sva_generate.json"
+MANIFEST_FORMAT = "sva_jax.generate/1"
+
+
+class DataFolderError(ValueError):
+    """A file in a data folder that cannot be read and must not be replaced; the message names it."""
+
+
+def _unreadable(path: str) -> str | None:
+    """Why the reader refuses ``path`` (None: a complete dataset)."""
     try:
         with hdf5.read_dataset(path) as ds:
-            return len(ds.demos) > 0
-    except (hdf5.DatasetError, OSError):
-        return False
+            return None if ds.demos else f"{path}: no demos"
+    except (hdf5.DatasetError, OSError) as err:
+        return str(err) if str(err).startswith(path) else f"{path}: {err}"
+
+
+def is_complete(path: str) -> bool:
+    """A file the reader accepts (written to the end): skip it on rerun."""
+    return os.path.exists(path) and _unreadable(path) is None
+
+
+def read_manifest(out: str) -> dict | None:
+    """The generator's record of its own files in ``out`` ({file name: "writing" | "done"}), None without one."""
+    path = os.path.join(out, MANIFEST)
+    if not os.path.exists(path):
+        return None
+    try:
+        with open(path) as f:
+            data = json.load(f)
+    except (OSError, ValueError) as err:
+        raise DataFolderError(f"{path}: cannot be read as the generator's manifest ({err}); "
+                              "restore or delete it") from None
+    if not isinstance(data, dict) or data.get("format") != MANIFEST_FORMAT:
+        raise DataFolderError(f"{path}: field 'format' is not {MANIFEST_FORMAT!r}; restore or delete it")
+    files = data.get("files")
+    if not isinstance(files, dict) or not all(v in ("writing", "done") for v in files.values()):
+        raise DataFolderError(f"{path}: field 'files' must map file names to \"writing\" or \"done\"")
+    return files
+
+
+def _write_manifest(out: str, files: dict) -> None:
+    with traces.atomic_output(os.path.join(out, MANIFEST)) as tmp:
+        with open(tmp, "w") as f:
+            json.dump({"format": MANIFEST_FORMAT, "files": files}, f, indent=2)
+
+
+def pending(out: str, names: Sequence[str]) -> dict[str, str | None]:
+    """Tasks of ``names`` whose file in ``out`` must be (re)generated: {name: None (no file) or why the
+    existing file is the generator's own unfinished output}. Raises :class:`DataFolderError` for a file
+    that cannot be read and is not (the manifest ``sva_generate.json`` in ``out`` says) such output."""
+    files = read_manifest(out) if os.path.isdir(out) else None
+    todo: dict[str, str | None] = {}
+    for name in names:
+        path = task_path(out, name)
+        if not os.path.exists(path):
+            todo[name] = None
+            continue
+        problem = _unreadable(path)
+        if problem is None:
+            continue
+        entry = None if files is None else files.get(os.path.basename(path))
+        if entry == "writing":
+            todo[name] = problem
+            continue
+        whose = (f"{out} was not made by the generator (no {MANIFEST})" if files is None else
+                 f"{MANIFEST} does not list it as the generator's output" if entry is None else
+                 f"the generator finished it ({MANIFEST}), so it changed since")
+        raise DataFolderError(f"{problem}; {whose}: it is not overwritten. Repair, move or delete it, "
+                              "or generate into another folder")
+    return todo
 
 
 def _episodes_from(traj: dict, final, k: int) -> hdf5.Episode | None:
@@ -94,17 +164,26 @@ def _episodes_from(traj: dict, final, k: int) -> hdf5.Episode | None:
 def generate(cfg: GenerateConfig) -> dict:
     """Write the suite's datasets; returns counts (kept / failed per task) and throughput."""
     cfg.check()
-    os.makedirs(cfg.out, exist_ok=True)
     tasks = get_suite(cfg.suite)
     if cfg.tasks:
         unknown = sorted(set(cfg.tasks) - {t.name for t in tasks})
         if unknown:
             raise ValueError(f"--tasks: {unknown} not in suite {cfg.suite!r}; known: {[t.name for t in tasks]}")
         tasks = tuple(t for t in tasks if t.name in cfg.tasks)
+    redo = pending(cfg.out, [t.name for t in tasks])  # refuses foreign unreadable files before writing anything
+    ours = not os.path.isdir(cfg.out) or not os.listdir(cfg.out)
+    os.makedirs(cfg.out, exist_ok=True)
+    manifest = {} if ours else read_manifest(cfg.out)
+    if ours:
+        _write_manifest(cfg.out, manifest)
+    for name, problem in redo.items():
+        if problem is not None:
+            print(f"{task_path(cfg.out, name)}: unfinished output of an earlier generator run ({problem}); "
+                  "generating it again", file=sys.stderr)
     report: dict = {"suite": cfg.suite, "tasks": {}, "frames": 0, "demos": 0, "seconds": 0.0}
     t_start = time.perf_counter()
     for scene_name, scene_tasks in scenes(tasks).items():
-        todo = [t for t in scene_tasks if not is_complete(task_path(cfg.out, t.name))]
+        todo = [t for t in scene_tasks if t.name in redo]
         for t in scene_tasks:
             if t not in todo:
                 report["tasks"][t.name] = {"skipped": "complete file exists"}
@@ -161,9 +240,18 @@ def generate(cfg: GenerateConfig) -> dict:
                               "timestep": env.config.physics.timestep, "max_steps": t.max_steps},
             )
             masks = {"train": list(range(n - cfg.valid)), "valid": list(range(n - cfg.valid, n))}
-            hdf5.write_episodes(task_path(cfg.out, t.name), eps, attrs, masks, image_compression=cfg.image_compression)
+            path = task_path(cfg.out, t.name)
+            if manifest is not None:
+                manifest[os.path.basename(path)] = "writing"
+                _write_manifest(cfg.out, manifest)
+            hdf5.write_episodes(path, eps, attrs, masks, image_compression=cfg.image_compression)
+            if manifest is not None:
+                manifest[os.path.basename(path)] = "done"
+                _write_manifest(cfg.out, manifest)
             frames = int(sum(len(e.actions) for e in eps))
             report["tasks"][t.name] = {"kept": n, "failed": failed[t.name], "frames": frames}
+            if redo[t.name] is not None:
+                report["tasks"][t.name]["regenerated"] = redo[t.name]
             report["frames"] += frames
             report["demos"] += n
     report["seconds"] = time.perf_counter() - t_start
@@ -186,7 +274,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     if unknown:
         print(f"error: --tasks: {unknown} not in suite {cfg.suite!r}; known: {[t.name for t in tasks]}", file=sys.stderr)
         raise SystemExit(2)
-    report = generate(cfg)
+    try:
+        report = generate(cfg)
+    except DataFolderError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     for name, r in report["tasks"].items():
         print(f"{name:45s} {json.dumps(r)}")
     print(f"{report['demos']} demos, {report['frames']} frames in {report['seconds']:.1f} s")

@@ -91,21 +91,21 @@ def step_flops(step: Callable, *args) -> float | None:
 
 # ------------------------------------------------------------------------- data
 def ensure_dataset(cfg: TrainConfig) -> None:
-    """Generate the suite's demos with the scripted expert if any task's file is missing (excluded
-    tasks too: evaluation reads their held-out demos)."""
-    suite_files = [programs.task_file(cfg, t.name) for t in get_suite(cfg.data.suite)]
-    if all(generate_lib.is_complete(p) for p in suite_files):
-        return
-    missing = [p for p in cfg.data.extra_video if not os.path.exists(p)]
-    if missing:
-        raise FileNotFoundError(f"data.extra_video: {missing} do not exist")
+    """Generate the suite's demos with the scripted expert where a task's file is missing or is the
+    generator's own unfinished output (excluded tasks too: evaluation reads their held-out demos); any
+    other unreadable file raises generate.DataFolderError. Process 0 writes; every process waits for it."""
     d = cfg.data
-    print(f"generating the {d.suite!r} dataset in {d.resolved_dir()} ({d.demos} demos per task)", file=sys.stderr)
-    if jax.process_index() == 0:
-        generate_lib.generate(generate_lib.GenerateConfig(
-            suite=d.suite, demos=d.demos, valid=d.valid, out=d.resolved_dir(), image_size=d.image_size,
-            seed=cfg.seed, max_steps=d.max_episode_steps,
-        ))
+    if generate_lib.pending(d.resolved_dir(), [t.name for t in get_suite(d.suite)]):
+        missing = [p for p in d.extra_video if not os.path.exists(p)]
+        if missing:
+            raise FileNotFoundError(f"data.extra_video: {missing} do not exist")
+        print(f"generating the {d.suite!r} dataset in {d.resolved_dir()} ({d.demos} demos per task)", file=sys.stderr)
+        if jax.process_index() == 0:
+            generate_lib.generate(generate_lib.GenerateConfig(
+                suite=d.suite, demos=d.demos, valid=d.valid, out=d.resolved_dir(), image_size=d.image_size,
+                seed=cfg.seed, max_steps=d.max_episode_steps,
+            ))
+    sharding.sync_hosts("dataset ready")
 
 
 def dataset_facts(cfg: TrainConfig, files: programs.DataFiles, run_dir: str) -> tuple[windows.ActionStats, tuple]:
@@ -397,8 +397,8 @@ def train(cfg: TrainConfig, progress: bool = True, devices: list | None = None) 
     """
     cfg.check()
     sharding.maybe_initialize_distributed()
+    ensure_dataset(cfg)  # first: a data folder it refuses leaves no run folder behind
     run_dir = ckpt_lib.prepare_run_dir(cfg)
-    ensure_dataset(cfg)
     files = programs.data_files(cfg)
     stats, languages = dataset_facts(cfg, files, run_dir)
     mesh = sharding.make_mesh(devices)
