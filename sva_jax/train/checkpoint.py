@@ -27,6 +27,7 @@ import orbax.checkpoint as ocp
 
 from sva_jax import config as config_lib
 from sva_jax.config import TrainConfig
+from sva_jax.train import sharding
 
 # Fields that may differ between a run and the invocation that resumes it.
 RESUME_FREE_FIELDS = {"resume", "overwrite", "stage", "run_dir", "max_steps_per_invocation", "time_limit_s",
@@ -69,19 +70,19 @@ def load_config(run_dir: str) -> TrainConfig:
 
 
 def prepare_run_dir(cfg: TrainConfig) -> str:
-    """Create, reuse (--resume, same config) or wipe (--overwrite) the run folder; refuse anything else."""
+    """Create, reuse (--resume, same config) or wipe (--overwrite) the run folder; refuse anything else.
+
+    Every process decides from the folder as it found it; process 0 changes it only after all have
+    looked, and every process returns once it is ready."""
     run_dir = cfg.resolved_run_dir()
     occupied = os.path.isdir(run_dir) and bool(os.listdir(run_dir))
-    if occupied and cfg.overwrite:
-        if jax.process_index() == 0:
-            shutil.rmtree(run_dir)
-        occupied = False
-    elif occupied and not cfg.resume:
+    wipe = occupied and cfg.overwrite
+    if occupied and not wipe and not cfg.resume:
         raise RunFolderError(
             f"{run_dir} already holds a run: pass --resume to continue it, --overwrite to start it over, "
             "or choose another --run-dir"
         )
-    elif occupied:
+    elif occupied and not wipe:
         saved = load_config(run_dir)
         changed = [f for f in config_lib.diff(saved, cfg) if f.split(".")[0] not in RESUME_FREE_FIELDS]
         if changed:
@@ -89,13 +90,17 @@ def prepare_run_dir(cfg: TrainConfig) -> str:
                 f"{run_dir}/config.json was written by a different config (fields {', '.join(changed)}); "
                 "resume with the same flags, use another --run-dir, or --overwrite"
             )
-    elif cfg.resume:
+    elif not occupied and cfg.resume:
         raise RunFolderError(f"--resume: {run_dir} holds no run to resume")
+    sharding.sync_hosts("run folder checked")
     if jax.process_index() == 0:
+        if wipe:
+            shutil.rmtree(run_dir)
         os.makedirs(run_dir, exist_ok=True)
         path = os.path.join(run_dir, "config.json")
         if not os.path.exists(path):
             write_json(path, {"format": config_lib.CONFIG_FORMAT, "config": config_lib.to_json(cfg)})
+    sharding.sync_hosts("run folder ready")
     return run_dir
 
 
@@ -119,8 +124,10 @@ def stage_done(run_dir: str, stage: str) -> dict | None:
 
 
 def mark_stage_done(run_dir: str, stage: str, info: dict) -> None:
+    """Process 0 writes the stage's done.json; every process returns once it is there (the next stage reads it)."""
     if jax.process_index() == 0:
         write_json(stage_done_path(run_dir, stage), info)
+    sharding.sync_hosts(f"stage {stage} done")
 
 
 class StageCheckpoints:
