@@ -35,6 +35,11 @@ def test_wrapped_reset_draws_the_mixture_and_lays_out_the_state(benv, tiny_physi
     one_hot = np.asarray(s.obs[:, -len(env.tasks):])
     np.testing.assert_array_equal(one_hot.argmax(-1), ids)
     np.testing.assert_allclose(np.asarray(s.obs[:, :3]), np.asarray(s.pipeline_state.obs["ee_pos"]), atol=1e-6)
+    # Object poses follow the arm's 15 entries: each object's position is its body's world position.
+    poses = np.asarray(s.obs[:, 15:15 + 7 * len(env.object_names)]).reshape(16, -1, 7)
+    bodies = [env.scene.entities[n].body for n in env.object_names]
+    np.testing.assert_allclose(poses[..., :3], np.asarray(s.pipeline_state.data.xpos)[:, bodies], atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(poses[..., 3:], axis=-1), 1.0, atol=1e-5)
     # Nothing holds at the start: the reward is the reach term alone.
     d = np.asarray(s.metrics["reach_distance"])
     assert (d > 0.05).all() and (np.asarray(s.metrics["success"]) == 0).all()
