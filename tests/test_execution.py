@@ -33,7 +33,7 @@ HW = (16, 16)
 TASKS = get_suite("tiny")
 MAX_STEPS = 120
 EXECUTE = 4  # replan every 4 steps; with stride 2 the harness renders every gcd(4, 2) = 2 steps into a ring of 2
-SPEC = windows.WindowSpec(history=2, future=2, stride=2, chunk=8, image_hw=HW, trace_mode="fixed")
+SPEC = windows.WindowSpec(history=2, future=2, stride=2, chunk=8, image_hw=HW, trace_span="fixed")
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 

@@ -69,7 +69,7 @@ def test_span_sampling_is_deterministic_given_a_seed_or_jax_key():
     key = jax.random.key(3)
     assert traces.sample_span(key, 30, 60) == traces.sample_span(key, 30, 60)
     assert traces.sample_span(jax.random.PRNGKey(3), 30, 60) == traces.sample_span(jax.random.PRNGKey(3), 30, 60)
-    with pytest.raises(ValueError, match="unknown trace mode"):
+    with pytest.raises(ValueError, match="unknown trace span"):
         traces.sample_span(0, 30, 60, mode="random")
 
 

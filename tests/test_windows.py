@@ -69,7 +69,7 @@ def test_window_trace_spans_follow_the_mode(robot):
         starts, ends = np.array(spans).T
         assert starts.min() >= 0 and starts.max() <= 8 and ends.min() >= 36 and ends.max() <= 42
         assert len(set(spans)) > 5
-        fixed = windows.cut_window(ds, "demo_1", 20, windows.WindowSpec(trace_mode="fixed"), rng=0)
+        fixed = windows.cut_window(ds, "demo_1", 20, windows.WindowSpec(trace_span="fixed"), rng=0)
         assert fixed.trace_span == (8, 36)
         assert fixed.trace[..., 0].max() == 255 and fixed.trace[..., 1:].max() == 0
         again = windows.cut_window(ds, "demo_1", 20, windows.WindowSpec(), rng=7)

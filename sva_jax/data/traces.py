@@ -105,7 +105,7 @@ def sample_span(
         start = int(gen.integers(0, first + 1))
         end = int(gen.integers(last, num_steps))
     else:
-        raise ValueError(f"unknown trace mode {mode!r}; expected 'variable' or 'fixed'")
+        raise ValueError(f"unknown trace span {mode!r}; expected 'variable' or 'fixed'")
     if end == start:
         end = min(start + 1, num_steps - 1)
         start = end - 1

@@ -42,7 +42,7 @@ class WindowSpec:
     future: int = 4  # h: future frames to predict
     stride: int = 4  # control steps between frames
     chunk: int = 16  # actions per window, starting at t
-    trace_mode: str = "variable"  # "variable" (paper default) or "fixed" (ablation), see traces.sample_span
+    trace_span: str = "variable"  # "variable" (paper default) or "fixed" (ablation), see traces.sample_span
     image_hw: tuple[int, int] | None = None  # resize frames and traces to this; None = as stored
     trace_thickness: int | None = None  # None = traces.default_thickness at the image size
     pad_start: bool = True  # anchors whose history starts before step 0 (first frame repeats)
@@ -51,8 +51,8 @@ class WindowSpec:
     def __post_init__(self):
         if min(self.history, self.future, self.stride, self.chunk) < 1:
             raise ValueError(f"history, future, stride and chunk must all be >= 1, got {self}")
-        if self.trace_mode not in ("variable", "fixed"):
-            raise ValueError(f"trace_mode must be 'variable' or 'fixed', got {self.trace_mode!r}")
+        if self.trace_span not in ("variable", "fixed"):
+            raise ValueError(f"trace_span must be 'variable' or 'fixed', got {self.trace_span!r}")
 
 
 def anchors(num_steps: int, spec: WindowSpec) -> np.ndarray:
@@ -224,7 +224,7 @@ def cut_window(
     else:
         frames = resize_frames(dataset.frames(demo, np.concatenate([hist, fut])), hw)
 
-    start, end = traces.sample_span(rng, t, num_steps, spec.history, spec.future, spec.stride, spec.trace_mode)
+    start, end = traces.sample_span(rng, t, num_steps, spec.history, spec.future, spec.stride, spec.trace_span)
     source = f"{info.path}: data/{demo} steps {start}..{end}"
     points = traces.validate(record.ee_pixel[start : end + 1], *info.image_hw, source=source, warn=False)
     if hw != info.image_hw:
