@@ -241,7 +241,7 @@ def _write_held_out(env, data_dir):
             ee_pixel = (np.array([10.0, 12.0]) + s * np.array([40.0, 30.0 - 4 * k])).astype(np.float32)
             images = np.full((STEPS, *DATA_HW, 3), 40 * k + 20 * d, np.uint8)
             actions = rng.uniform(-1, 1, (STEPS, 7)).astype(np.float32)
-            eps.append(hdf5.Episode(images=images, ee_pixel=ee_pixel, actions=actions, states=states))
+            eps.append(hdf5.DemoArrays(images=images, ee_pixel=ee_pixel, actions=actions, states=states))
         actions_by_task[task.name] = [e.actions for e in eps]
         hdf5.write_episodes(os.path.join(data_dir, f"{task.name}_demo.hdf5"), eps,
                             hdf5.DatasetAttrs(language=task.language, task_name=task.name),

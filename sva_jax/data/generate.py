@@ -76,14 +76,14 @@ def is_complete(path: str) -> bool:
         return False
 
 
-def _episodes_from(traj: dict, final, k: int) -> hdf5.Episode | None:
+def _episodes_from(traj: dict, final, k: int) -> hdf5.DemoArrays | None:
     """World ``k`` of a recorded batch, cut at its first success; None if it failed."""
     if not bool(final.success[k]):
         return None
     active = np.asarray(traj["active"][:, k])
     length = int(active.sum())  # steps taken before the world froze (it freezes once done)
     obs = {key: np.asarray(v[:length, k]) for key, v in traj["obs"].items()}
-    return hdf5.Episode(
+    return hdf5.DemoArrays(
         images=obs["agentview_rgb"], ee_pos=obs["ee_pos"], actions=np.asarray(traj["actions"][:length, k]),
         ee_ori=obs["ee_ori"], gripper_states=obs["gripper_states"], joint_states=obs["joint_states"],
         states=np.asarray(traj["states"][:length, k], np.float64), rewards=np.asarray(traj["rewards"][:length, k]),
@@ -119,7 +119,7 @@ def generate(cfg: GenerateConfig) -> dict:
             final, _, traj = rollout.scan_expert(env, state, plans, max_steps, record=True)
             return final, traj
 
-        kept: dict[str, list[hdf5.Episode]] = {t.name: [] for t in todo}
+        kept: dict[str, list[hdf5.DemoArrays]] = {t.name: [] for t in todo}
         failed = {t.name: 0 for t in todo}
         key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), zlib.crc32(scene_name.encode()) % (2**31))
         bar = tqdm(total=cfg.demos * len(todo), desc=f"{scene_name} demos", unit="demo", file=sys.stderr)

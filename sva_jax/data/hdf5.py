@@ -56,8 +56,11 @@ class DatasetError(ValueError):
 
 
 @dataclasses.dataclass
-class Episode:
-    """One demonstration in memory, as the writer takes it (None = key not written)."""
+class DemoArrays:
+    """One demonstration's arrays in memory, as the writer takes them (None = key not written).
+
+    Read back, a demonstration is a :class:`Demo`.
+    """
 
     images: np.ndarray  # (T, H, W, 3) uint8, row 0 = image top
     ee_pos: np.ndarray | None = None  # (T, 3) world
@@ -138,7 +141,7 @@ def synthetic_episode(
     image_hw: tuple[int, int] = (32, 32),
     seed: int = 0,
     camera: camera_lib.Camera | None = None,
-) -> Episode:
+) -> DemoArrays:
     """A small, fully populated episode for tests and benchmarks (no simulator needed).
 
     The end effector moves along a smooth curve that stays inside the image;
@@ -169,7 +172,7 @@ def synthetic_episode(
     actions[:, 6] = np.where(s < 0.5, -1.0, 1.0)
     rewards = np.zeros(length, np.float32)
     rewards[-1] = 1.0
-    return Episode(
+    return DemoArrays(
         images=images,
         ee_pos=ee_pos.astype(np.float32),
         actions=actions,
@@ -185,7 +188,7 @@ def synthetic_episode(
 # ----------------------------------------------------------------------------- writer
 
 
-def _write_demo(group: h5py.Group, file: str, name: str, episode: Episode, camera: camera_lib.Camera | None,
+def _write_demo(group: h5py.Group, file: str, name: str, episode: DemoArrays, camera: camera_lib.Camera | None,
                 actionless: bool, image_compression: str | None) -> tuple[int, tuple[int, int]]:
     """Write one demo group after checking every array; returns (T, (H, W))."""
     images = np.asarray(episode.images)
@@ -221,7 +224,7 @@ def _write_demo(group: h5py.Group, file: str, name: str, episode: Episode, camer
 
 def write_episodes(
     path: str | os.PathLike,
-    episodes: Iterable[Episode],
+    episodes: Iterable[DemoArrays],
     attrs: DatasetAttrs,
     masks: Mapping[str, Sequence[int | str]] | None = None,
     image_compression: str | None = None,
