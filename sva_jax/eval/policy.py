@@ -10,8 +10,9 @@ loop when a policy has two pure functions:
 ``control`` gets the chunk's action for that step and the batched env state.
 The bundle adapter plans with ``bundle.act`` and passes the chunk through;
 the expert adapter plans nothing and overrides every action with
-``expert.act`` on the state, so it runs through exactly the same rendering,
-stopping and metrics as a trained model (upper bound and harness check).
+``sim.rollout.expert_act`` on the state (the one expert policy, which data
+generation runs too), so it goes through exactly the same rendering, stopping
+and metrics as a trained model (upper bound and harness check).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import numpy as np
 
 from sva_jax.data.windows import WindowSpec
 from sva_jax.sim import expert as expert_lib
+from sva_jax.sim import rollout
 
 Array = Any
 
@@ -85,18 +87,14 @@ def expert_policy(image_hw: tuple[int, int] = (128, 128), execute_steps: int = 8
     """
 
     def init(env, task_ids):
-        plans = expert_lib.plan_batch(env, list(np.asarray(task_ids).tolist()))
-        es = jax.vmap(lambda _: expert_lib.init_state())(jnp.arange(len(task_ids)))
-        return plans, es
+        return rollout.expert_start(expert_lib.plan_batch(env, list(np.asarray(task_ids).tolist())))
 
     def plan(env, carry, obs: PlanInput, key):
         b = obs.history.shape[0]
         return carry, jnp.zeros((b, execute_steps, 7), jnp.float32)
 
     def control(env, carry, state, action):
-        plans, es = carry
-        act, es = jax.vmap(lambda p, e, d: expert_lib.act(env, p, e, d))(plans, es, state.data)
-        return (plans, es), act
+        return rollout.expert_act(env, carry, state)
 
     return EvalPolicy(
         name="expert", window=WindowSpec(history=1, future=1, stride=execute_steps, chunk=execute_steps,

@@ -1,12 +1,16 @@
-"""Batched closed-loop rollouts as single compiled calls (``lax.scan`` / ``while_loop`` over steps).
+"""The scripted expert as a batched policy, and its closed-loop rollouts as single compiled calls.
 
-A policy is ``policy(policy_state, env_state) -> (action, policy_state)`` for
-one world; rollouts vmap it together with ``env.step`` over the batch.
+The expert over a batch of worlds is :func:`expert_start` (its carry: the
+worlds' plans and expert states) and :func:`expert_act` (one control step:
+next carry and action from the batched env state). The rollouts below
+(``lax.scan`` / ``while_loop`` over steps, used by data generation and the
+benchmarks) and the evaluation harness's expert (``eval.policy.expert_policy``)
+both run it.
 """
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -14,24 +18,20 @@ import jax.numpy as jnp
 from sva_jax.sim import expert as expert_lib
 
 Array = Any
-Policy = Callable[[Any, Any], tuple[Array, Any]]
+ExpertCarry = tuple[expert_lib.Plan, expert_lib.ExpertState]  # batched over worlds
 
 
-def expert_policy(env, plan) -> Policy:
-    """The scripted expert for one world with its plan, as a Policy."""
-
-    def policy(es, state):
-        return expert_lib.act(env, plan, es, state.data)
-
-    return policy
+def expert_start(plans: expert_lib.Plan) -> ExpertCarry:
+    """The expert's carry at the first step of worlds with these (stacked) plans."""
+    n = plans.num_phases.shape[0]
+    return plans, jax.vmap(lambda _: expert_lib.init_state())(jnp.arange(n))
 
 
-def _batched_step(env, policy_fn):
-    def one(pstate, state, plan):
-        action, pstate = policy_fn(env, plan)(pstate, state)
-        return action, pstate, env.step(state, action)
-
-    return jax.vmap(one)
+def expert_act(env, carry: ExpertCarry, state) -> tuple[ExpertCarry, Array]:
+    """One control step of the expert in every world: (next carry, actions (B, 7))."""
+    plans, es = carry
+    action, es = jax.vmap(lambda p, e, d: expert_lib.act(env, p, e, d))(plans, es, state.data)
+    return (plans, es), action
 
 
 def scan_expert(env, state, plans, num_steps: int, record: bool = True):
@@ -41,35 +41,32 @@ def scan_expert(env, state, plans, num_steps: int, record: bool = True):
     trajectory: the observation the action was chosen from, the action, the
     reward and done flag after it, and the flat simulator state before it.
     """
-    step = _batched_step(env, expert_policy)
-    es0 = jax.vmap(lambda _: expert_lib.init_state())(jnp.arange(state.step.shape[0]))
 
-    def body(carry, _):
-        es, st = carry
-        action, es2, st2 = step(es, st, plans)
+    def body(loop, _):
+        carry, st = loop
+        carry, action = expert_act(env, carry, st)
+        st2 = jax.vmap(env.step)(st, action)
         out = None
         if record:
             out = dict(obs=st.obs, actions=action, rewards=st2.reward, dones=st2.done,
                        states=jax.vmap(env.full_state)(st.data), active=~st.done)
-        return (es2, st2), out
+        return (carry, st2), out
 
-    (es, final), traj = jax.lax.scan(body, (es0, state), None, length=num_steps)
+    ((_, es), final), traj = jax.lax.scan(body, (expert_start(plans), state), None, length=num_steps)
     return final, es, traj
 
 
 def run_expert_until_done(env, state, plans, max_steps: int):
     """Run the expert until every world is done (or ``max_steps``); no trajectory kept."""
-    step = _batched_step(env, expert_policy)
-    es0 = jax.vmap(lambda _: expert_lib.init_state())(jnp.arange(state.step.shape[0]))
 
-    def cond(carry):
-        i, _, st = carry
+    def cond(loop):
+        i, _, st = loop
         return (i < max_steps) & ~jnp.all(st.done)
 
-    def body(carry):
-        i, es, st = carry
-        _, es, st = step(es, st, plans)
-        return i + 1, es, st
+    def body(loop):
+        i, carry, st = loop
+        carry, action = expert_act(env, carry, st)
+        return i + 1, carry, jax.vmap(env.step)(st, action)
 
-    _, es, final = jax.lax.while_loop(cond, body, (jnp.int32(0), es0, state))
+    _, (_, es), final = jax.lax.while_loop(cond, body, (jnp.int32(0), expert_start(plans), state))
     return final, es
