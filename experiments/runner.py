@@ -23,6 +23,7 @@ import time
 from typing import Callable, Literal
 
 from sva_jax import config as config_lib
+from sva_jax import io as atomic_io
 from sva_jax.config import TrainConfig
 from sva_jax.eval.config import EvalConfig
 from sva_jax.logging import McapLogger
@@ -130,9 +131,7 @@ def format_table(experiment: Experiment, rows: list[dict], header: dict) -> str:
 
 
 def _write(path: str, text: str) -> None:
-    with open(path + ".tmp", "w") as f:
-        f.write(text)
-    os.replace(path + ".tmp", path)
+    atomic_io.write_text(path, text)
 
 
 def _save_table(root: str, experiment: Experiment, header: dict, rows: list[dict]) -> None:

@@ -44,6 +44,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import h5py
 import numpy as np
 
+from sva_jax.io import atomic_file
 from sva_jax.data import traces
 from sva_jax.sim import camera as camera_lib
 
@@ -239,7 +240,7 @@ def write_episodes(
     ``image_compression``: h5py filter for images ("lzf", "gzip") or None.
     """
     path = os.fspath(path)
-    with traces.atomic_output(path) as tmp:
+    with atomic_file(path) as tmp:
         with h5py.File(tmp, "w") as f:
             data = f.create_group("data")
             total, image_hw, count = 0, None, 0

@@ -30,7 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from sva_jax.data import hdf5, traces, windows
+from sva_jax.data import hdf5, windows
+from sva_jax.io import atomic_file
 from sva_jax.models import vae as vae_lib
 
 Array = Any
@@ -107,7 +108,7 @@ def ensure(
                         parts.append(np.asarray(encode(pad), np.float32)[: len(chunk)])
                     table[name] = np.concatenate(parts)
                 os.makedirs(os.path.dirname(out), exist_ok=True)
-                with traces.atomic_output(out) as tmp:
+                with atomic_file(out) as tmp:
                     with open(tmp, "wb") as f:
                         np.savez(f, **table)
         tables.append(load(out))

@@ -24,18 +24,17 @@ Conventions
 
 from __future__ import annotations
 
-import contextlib
 import heapq
 import json
 import os
-import tempfile
 import warnings
-from typing import Any, Iterator, Sequence
+from typing import Any, Sequence
 
 import cv2
 import jax
 import numpy as np
 
+from sva_jax.io import write_bytes, write_text
 from sva_jax.sim import camera as camera_lib
 
 FADE_START = 1.0
@@ -244,29 +243,7 @@ def save_png(path: str | os.PathLike, image: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     if not ok:
         raise ValueError(f"{path}: could not encode the image as PNG")
-    with atomic_output(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(buf.tobytes())
-
-
-@contextlib.contextmanager
-def atomic_output(path: str | os.PathLike) -> Iterator[str]:
-    """A temporary path beside ``path`` that replaces it only if the block finishes.
-
-    The data layer's one way of writing files (PNG, JSON, HDF5), so an
-    interrupted write never leaves a half-written file under the real name.
-    It lives here because this is the module every other data module imports.
-    """
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-    os.close(fd)
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    write_bytes(path, buf.tobytes())
 
 
 # ----------------------------------------------------------------------------- hand-drawn input
@@ -404,9 +381,7 @@ def from_png(
 def save_points_json(path: str | os.PathLike, points: Any, image_hw: tuple[int, int]) -> None:
     """Write a hand-drawn trace as JSON {"image_size": [h, w], "points": [[x, y], ...]} (atomically)."""
     data = {"image_size": [int(image_hw[0]), int(image_hw[1])], "points": np.asarray(points, float).tolist()}
-    with atomic_output(path) as tmp:
-        with open(tmp, "w") as f:
-            json.dump(data, f)
+    write_text(path, json.dumps(data))
 
 
 def load(path: str | os.PathLike, target_hw: tuple[int, int], start_hint: Any = None) -> np.ndarray:

@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from sva_jax.data import hdf5, traces
+from sva_jax.io import write_json
 from sva_jax.sim import camera as camera_lib
 
 STATS_FORMAT = "sva_jax.action_stats/1"
@@ -152,9 +153,7 @@ class ActionStats:
         return cls(minimum=minimum, maximum=maximum, count=int(data.get("count", 0)), eps=float(data.get("eps", 1e-6)))
 
     def save(self, path: str | os.PathLike) -> None:
-        with traces.atomic_output(path) as tmp:
-            with open(tmp, "w") as f:
-                json.dump(self.to_json(), f, indent=1)
+        write_json(path, self.to_json(), indent=1)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "ActionStats":

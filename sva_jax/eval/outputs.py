@@ -14,45 +14,21 @@ MCAP topics (sim time, one control step = ``control_dt``):
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
-import shutil
-import tempfile
 import warnings
-from typing import Any, Iterator
+from typing import Any
 
 import cv2
 import numpy as np
 
 from sva_jax.data import traces
+from sva_jax.io import atomic_dir
 from sva_jax.logging.mcap_log import McapLogger
 from sva_jax.sim import camera as camera_lib
 
 PATH_RGB = (0, 255, 255)
-
-
-@contextlib.contextmanager
-def atomic_dir(path: str) -> Iterator[str]:
-    """A temporary folder that becomes ``path`` only if the block finishes (an old ``path`` is replaced)."""
-    path = os.path.abspath(path)
-    parent = os.path.dirname(path)
-    os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=parent)
-    try:
-        yield tmp
-        old = None
-        if os.path.exists(path):
-            old = tempfile.mkdtemp(prefix="." + os.path.basename(path) + ".", suffix=".old", dir=parent)
-            os.rmdir(old)
-            os.rename(path, old)
-        os.rename(tmp, path)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    finally:
-        if os.path.exists(tmp):
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _jsonable(obj: Any) -> Any:

@@ -28,7 +28,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
 from typing import Any, Callable, Iterable, Iterator, Mapping, Optional, Sequence
 
@@ -47,6 +46,8 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from mcap_protobuf.schema import register_schema
+
+from sva_jax.io import PendingFile
 
 FOXGLOVE_PIXEL_OFFSET = 0.5
 SCALARS_SCHEMA_NAME = "sva_jax.Scalars"
@@ -171,15 +172,8 @@ class McapLogger:
         self.path = os.fspath(path)
         self.step_period_ns = int(step_period_ns)
         self.flush_every_s = float(flush_every_s)
-        folder = os.path.dirname(os.path.abspath(self.path))
-        os.makedirs(folder, exist_ok=True)
-        fd, self._tmp_path = tempfile.mkstemp(
-            prefix="." + os.path.basename(self.path) + ".", suffix=".tmp", dir=folder
-        )
-        self._file = os.fdopen(fd, "wb")
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(self._tmp_path, 0o666 & ~umask)  # mkstemp's 0600 would survive the rename
+        self._pending = PendingFile(self.path, make_parents=True)
+        self._file = open(self._pending.tmp, "wb")
         compression_type = {
             "zstd": CompressionType.ZSTD,
             "lz4": CompressionType.LZ4,
@@ -388,7 +382,7 @@ class McapLogger:
             self._file.flush()
             os.fsync(self._file.fileno())
             self._file.close()
-            os.replace(self._tmp_path, self.path)
+            self._pending.commit()
         except BaseException:
             self.abort()
             raise
@@ -400,8 +394,7 @@ class McapLogger:
         try:
             self._file.close()
         finally:
-            if os.path.exists(self._tmp_path):
-                os.remove(self._tmp_path)
+            self._pending.discard()
 
 
 class JsonDecoderFactory(McapDecoderFactory):

@@ -26,6 +26,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from sva_jax import config as config_lib
+from sva_jax import io as atomic_io
 from sva_jax.config import TrainConfig
 
 # Fields that may differ between a run and the invocation that resumes it.
@@ -39,10 +40,7 @@ class RunFolderError(ValueError):
 
 def write_json(path: str, obj: Any) -> None:
     """Write ``obj`` as JSON so that a reader never sees a half-written file (temp file + rename)."""
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
+    atomic_io.write_json(path, obj, indent=2)
 
 
 def read_json(path: str) -> Any:
