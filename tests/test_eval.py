@@ -4,6 +4,7 @@ Two MJX replanning steps are compiled (expert and a stand-in PolicyBundle),
 both at 32x32 with six worlds, so they share the env and its reset + render.
 """
 
+import dataclasses
 import json
 import sys
 import os
@@ -14,7 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sva_jax.data import hdf5
+from sva_jax import metrics as metrics_lib
+from sva_jax.data import hdf5, traces
 from sva_jax.data.windows import ActionStats, WindowSpec
 from sva_jax.eval import EvalConfig, EvalInputError, Episode, cli, harness, sketch
 from sva_jax.eval import episodes as episodes_lib
@@ -104,6 +106,20 @@ def test_history_layout_renders_only_steps_a_history_can_use():
 # ----------------------------------------------------------------------------- (3) trace input and bad input
 
 
+def test_trace_file_written_by_data_traces_loads_in_traces_option(tmp_path):
+    path = str(tmp_path / "mine.json")
+    drawn = np.array([[10.0, 100.0], [64.5, 60.0], [120.0, 20.0]])
+    traces.save_points_json(path, drawn, (128, 128), task="turn_on_the_stove", seed=1)
+    cfg = EvalConfig(policy="expert", suite="tiny", traces=path)
+    (ep,) = cli.build_episodes(cfg, "tiny", HW, None)
+    assert (ep.task, ep.seed, ep.init_state, ep.trace_id) == ("turn_on_the_stove", 1, None, "mine.json#0")
+    np.testing.assert_allclose(ep.trace, camera_lib.rescale_pixels(drawn, (128, 128), HW), atol=1e-5)
+    human = traces.read_trace_file(episodes_lib.human_traces_path("tiny"))
+    traces.write_trace_file(path, human)
+    eps = cli.build_episodes(dataclasses.replace(cfg, traces_per_task=1), "tiny", HW, None)
+    assert sorted(e.task for e in eps) == sorted(TASK_NAMES)
+
+
 def test_trace_json_is_rescaled_and_validated(tmp_path):
     doc = {"image_size": [64, 64], "traces": [
         {"task": "turn_on_the_stove", "seed": 2, "points": [[0, 0], [31.5, 31.5], [63, 10]]},
@@ -151,7 +167,10 @@ def test_human_traces_are_valid_and_reproducible():
     assert sketch.check_human_traces(path, "tiny") == []
     with open(path) as f:
         shipped = json.load(f)
-    assert shipped == sketch.sketch_traces("tiny")  # regenerating gives the shipped file
+    fresh = sketch.sketch_traces("tiny")
+    assert shipped == fresh.to_json()  # regenerating gives the shipped file, byte for byte
+    with open(path) as f:
+        assert f.read() == traces.format_trace_file(fresh)
     assert all(3 <= len(e["points"]) <= 8 for e in shipped["traces"])
 
 

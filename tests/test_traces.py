@@ -119,8 +119,28 @@ def test_hand_drawn_points_are_rescaled_like_the_camera_and_render_the_same(tmp_
     np.testing.assert_allclose(points, expected, atol=1e-5)
     np.testing.assert_array_equal(traces.render(points, 64, 64), traces.render(expected, 64, 64))
     path = tmp_path / "drawing.json"
-    traces.save_points_json(path, drawn, (256, 256))
+    traces.save_points_json(path, drawn, (256, 256), task="open_the_drawer")
     np.testing.assert_allclose(traces.load(path, (64, 64)), points, atol=1e-5)
+
+
+def test_trace_file_round_trips_and_names_the_bad_field(tmp_path):
+    records = (traces.TraceRecord(task="a", points=np.array([[1.0, 2.0], [3.5, 4.0]]), seed=3),
+               traces.TraceRecord(task="b", points=np.array([[0.0, 0.0], [9.0, 9.0]]), init_state=np.arange(4.0)))
+    path = tmp_path / "t.json"
+    traces.write_trace_file(path, traces.TraceFile(image_hw=(16, 32), traces=records))
+    assert path.read_text().splitlines()[2] == '  {"task": "a", "seed": 3, "points": [[1, 2], [3.5, 4]]},'
+    back = traces.read_trace_file(path)
+    assert back.image_hw == (16, 32) and [r.task for r in back.traces] == ["a", "b"]
+    assert back.traces[0].seed == 3 and back.traces[0].init_state is None
+    np.testing.assert_array_equal(back.traces[1].init_state, np.arange(4.0))
+    np.testing.assert_array_equal(back.traces[0].points, records[0].points)
+    with pytest.raises(traces.TraceFileError, match="traces holds 2 traces"):
+        traces.load(path, (16, 32))
+    bad = {"image_size": [16, 16], "traces": [{"task": "a", "seed": 1, "init_state": [0.0], "points": [[1, 1], [2, 2]]}]}
+    with pytest.raises(traces.TraceFileError, match=r"src: traces\[0\]: give either seed or init_state"):
+        traces.parse_trace_file(bad, "src")
+    with pytest.raises(traces.TraceFileError, match=r"src: traces\[0\].points: a trace needs at least 2 points"):
+        traces.parse_trace_file({"image_size": [16, 16], "traces": [{"task": "a", "points": [[1, 1]]}]}, "src")
 
 
 def test_png_of_a_trace_image_round_trips_with_its_direction(tmp_path):
@@ -177,8 +197,8 @@ def test_unusable_trace_files_raise(tmp_path):
     cv2.imwrite(str(tmp_path / "blank.png"), np.zeros((16, 16, 3), np.uint8))
     with pytest.raises(ValueError, match="blank.png: no stroke found"):
         traces.from_png(tmp_path / "blank.png")
-    (tmp_path / "bad.json").write_text(json.dumps({"points": [[1, 2]]}))
-    with pytest.raises(ValueError, match="bad.json: expected JSON"):
+    (tmp_path / "bad.json").write_text(json.dumps({"image_size": [32, 32], "points": [[1, 2], [3, 4]]}))
+    with pytest.raises(ValueError, match="bad.json: traces is missing"):
         traces.load(tmp_path / "bad.json", (32, 32))
     with pytest.raises(ValueError, match="no such trace file"):
         traces.load(tmp_path / "missing.png", (32, 32))

@@ -3,7 +3,8 @@
 The steering signal of SVA (paper, section 3.2) is the end effector's path in
 pixels, rendered as an image that the VAE encodes like a camera frame. This
 module is the one place that extracts, samples, validates, loads and renders
-traces; training windows and evaluation both call it.
+traces, and reads and writes trace files (:class:`TraceFile`); training
+windows and evaluation both call it.
 
 Conventions
   * Points are float arrays (N, 2) of pixel coordinates (x=column, y=row)
@@ -24,6 +25,7 @@ Conventions
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import json
 import os
@@ -378,28 +380,163 @@ def from_png(
     return from_points(points, (height, width), target_hw, source=name)
 
 
-def save_points_json(path: str | os.PathLike, points: Any, image_hw: tuple[int, int]) -> None:
-    """Write a hand-drawn trace as JSON {"image_size": [h, w], "points": [[x, y], ...]} (atomically)."""
-    data = {"image_size": [int(image_hw[0]), int(image_hw[1])], "points": np.asarray(points, float).tolist()}
-    write_text(path, json.dumps(data))
+# ----------------------------------------------------------------------------- trace files
+
+
+TRACE_FIELDS = ("task", "seed", "init_state", "points")
+
+
+class TraceFileError(ValueError):
+    """A trace file (or document) that does not follow the format; the message names the file and field."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TraceRecord:
+    """One trace of a trace file and the episode it steers."""
+
+    task: str
+    points: np.ndarray  # (N >= 2, 2) float64 finite pixels of the file's image_size, as drawn (not clipped)
+    seed: int = 0  # initial state = env.reset(PRNGKey(seed)) unless init_state is given
+    init_state: np.ndarray | None = None  # qpos (nq,) or flat (qpos, qvel, ctrl); overrides seed
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TraceFile:
+    """The trace file format, read by ``python -m sva_jax.eval --traces FILE.json`` and the steering page::
+
+        {"image_size": [H, W],
+         "traces": [{"task": NAME, "seed": 0, "points": [[x, y], ...]},
+                    {"task": NAME, "init_state": [...], "points": [[x, y], ...]}, ...]}
+
+    Points are pixels (module conventions) of an H x W agentview image; an
+    entry has ``seed`` (default 0) or ``init_state``, not both.
+    """
+
+    image_hw: tuple[int, int]
+    traces: tuple[TraceRecord, ...]
+
+    def to_json(self) -> dict:
+        entries = []
+        for r in self.traces:
+            entry: dict[str, Any] = {"task": r.task}
+            if r.init_state is None:
+                entry["seed"] = int(r.seed)
+            else:
+                entry["init_state"] = np.asarray(r.init_state, np.float64).tolist()
+            entry["points"] = [[_number(v) for v in p] for p in np.asarray(r.points, np.float64)]
+            entries.append(entry)
+        return {"image_size": [int(self.image_hw[0]), int(self.image_hw[1])], "traces": entries}
+
+
+def _number(v: float) -> int | float:
+    """A coordinate for JSON: whole pixels (clicks) stay integers."""
+    return int(v) if float(v).is_integer() else float(v)
+
+
+def format_trace_file(trace_file: TraceFile) -> str:
+    """The file's text: one trace per line, readable and diff-friendly."""
+    doc = trace_file.to_json()
+    lines = [json.dumps(e, separators=(", ", ": ")) for e in doc["traces"]]
+    return '{"image_size": %s,\n "traces": [\n  %s\n ]}\n' % (json.dumps(doc["image_size"]), ",\n  ".join(lines))
+
+
+def write_trace_file(path: str | os.PathLike, trace_file: TraceFile) -> None:
+    """Write a trace file (atomically)."""
+    write_text(path, format_trace_file(trace_file))
+
+
+def save_points_json(path: str | os.PathLike, points: Any, image_hw: tuple[int, int], task: str, seed: int = 0,
+                     init_state: Any = None) -> None:
+    """Write one drawn trace (pixels of an ``image_hw`` image) for ``task`` as a trace file."""
+    record = TraceRecord(task=task, points=np.asarray(points, np.float64), seed=seed,
+                         init_state=None if init_state is None else np.asarray(init_state, np.float64))
+    write_trace_file(path, TraceFile(image_hw=(int(image_hw[0]), int(image_hw[1])), traces=(record,)))
+
+
+def _parse_points(points: Any, where: str) -> np.ndarray:
+    try:
+        pts = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TraceFileError(f"{where}: points must be a list of [x, y] numbers") from None
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise TraceFileError(f"{where}: points must be a list of [x, y] pairs, got shape {pts.shape}")
+    if len(pts) < 2:
+        raise TraceFileError(f"{where}: a trace needs at least 2 points, got {len(pts)}")
+    if not np.isfinite(pts).all():
+        raise TraceFileError(f"{where}: points contain NaN/inf")
+    return pts
+
+
+def _parse_record(entry: Any, where: str) -> TraceRecord:
+    if not isinstance(entry, dict):
+        raise TraceFileError(f"{where} must be an object with task, seed or init_state, and points")
+    unknown = sorted(set(entry) - set(TRACE_FIELDS))
+    if unknown:
+        raise TraceFileError(f"{where}: unknown field(s) {unknown}")
+    task = entry.get("task")
+    if not isinstance(task, str) or not task:
+        raise TraceFileError(f"{where}.task must be a task name, got {task!r}")
+    if "points" not in entry:
+        raise TraceFileError(f"{where}.points is missing")
+    points = _parse_points(entry["points"], f"{where}.points")
+    if "init_state" in entry:
+        if "seed" in entry:
+            raise TraceFileError(f"{where}: give either seed or init_state, not both")
+        try:
+            init_state = np.asarray(entry["init_state"], np.float64)
+        except (TypeError, ValueError):
+            init_state = None
+        if init_state is None or init_state.ndim != 1 or not np.isfinite(init_state).all():
+            raise TraceFileError(f"{where}.init_state must be a flat list of finite numbers")
+        return TraceRecord(task=task, points=points, init_state=init_state)
+    seed = entry.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise TraceFileError(f"{where}.seed must be a non-negative integer, got {seed!r}")
+    return TraceRecord(task=task, points=points, seed=int(seed))
+
+
+def parse_trace_file(doc: Any, source: str) -> TraceFile:
+    """A decoded trace document -> :class:`TraceFile`; errors name ``source`` and the field."""
+    if not isinstance(doc, dict):
+        raise TraceFileError(f'{source}: expected a JSON object {{"image_size": [H, W], "traces": [...]}}')
+    size = doc.get("image_size")
+    if not isinstance(size, list) or len(size) != 2 or not all(
+            isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size):
+        raise TraceFileError(f"{source}: image_size must be [H, W] with positive integers, got {size!r}")
+    entries = doc.get("traces")
+    if "traces" not in doc and "points" in doc:
+        raise TraceFileError(f'{source}: traces is missing; a document {{"image_size", "points"}} is not a trace '
+                             'file: put the points in "traces": [{"task": NAME, "seed": 0, "points": [...]}]')
+    if not isinstance(entries, list) or not entries:
+        raise TraceFileError(f"{source}: traces must be a non-empty list of {{task, seed | init_state, points}}")
+    records = tuple(_parse_record(e, f"{source}: traces[{i}]") for i, e in enumerate(entries))
+    return TraceFile(image_hw=(int(size[0]), int(size[1])), traces=records)
+
+
+def read_trace_file(path: str | os.PathLike) -> TraceFile:
+    """Read and check a trace file (see :class:`TraceFile`); errors name the file and field."""
+    name = os.fspath(path)
+    try:
+        with open(name) as f:
+            doc = json.load(f)
+    except OSError as err:
+        raise TraceFileError(f"{name}: cannot read the trace file ({err.strerror})") from None
+    except ValueError as err:
+        raise TraceFileError(f"{name}: not valid JSON ({err})") from None
+    return parse_trace_file(doc, name)
 
 
 def load(path: str | os.PathLike, target_hw: tuple[int, int], start_hint: Any = None) -> np.ndarray:
-    """A trace file (``.png`` drawing or ``.json`` points) -> validated points (N, 2) at ``target_hw``."""
+    """A ``.png`` drawing or a trace file holding one trace -> validated points (N, 2) at ``target_hw``."""
     name = os.fspath(path)
     if not os.path.exists(name):
         raise ValueError(f"{name}: no such trace file")
     if name.lower().endswith(".png"):
         return from_png(name, target_hw, start_hint=start_hint)
     if name.lower().endswith(".json"):
-        try:
-            with open(name) as f:
-                data = json.load(f)
-            image_hw = tuple(int(v) for v in data["image_size"])
-            points = data["points"]
-        except (ValueError, KeyError, TypeError) as err:
-            raise ValueError(
-                f'{name}: expected JSON {{"image_size": [h, w], "points": [[x, y], ...]}} ({err})'
-            ) from None
-        return from_points(points, image_hw, target_hw, source=name)
+        trace_file = read_trace_file(name)
+        if len(trace_file.traces) != 1:
+            raise TraceFileError(f"{name}: traces holds {len(trace_file.traces)} traces; expected one "
+                                 "(read_trace_file reads them all)")
+        return from_points(trace_file.traces[0].points, trace_file.image_hw, target_hw, source=f"{name}: traces[0]")
     raise ValueError(f"{name}: unknown trace file type; expected .png or .json")

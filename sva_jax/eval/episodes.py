@@ -6,24 +6,17 @@ of the *model's* image (``image_hw``), already rescaled with
 naming the file and field; the CLI turns it into exit code 2 before anything
 is written.
 
-Trace file format (``--traces FILE.json``)::
-
-    {"image_size": [H, W],
-     "traces": [{"task": NAME, "seed": 0, "points": [[x, y], ...]},
-                {"task": NAME, "init_state": [...], "points": [[x, y], ...]}, ...]}
-
-Pixels are (x = column, y = row) with the top-left pixel centre at (0, 0) in
-the agentview image of size H x W. ``seed`` picks the initial state
-``env.reset(PRNGKey(seed))`` (the same rule the built-in human traces were
-sketched from); ``init_state`` gives it directly, as qpos or as the flat
-(qpos, qvel, ctrl) state of the datasets. A PNG folder holds drawings named
-``TASK.png`` (seed 0) or ``TASK_seed<K>.png``.
+The trace file format (``--traces FILE.json``) is ``data.traces.TraceFile``'s:
+an image size and, per trace, a task, ``seed`` or ``init_state``, and points.
+``seed`` picks the initial state ``env.reset(PRNGKey(seed))`` (the same rule
+the built-in human traces were sketched from); ``init_state`` gives it
+directly, as qpos or as the flat (qpos, qvel, ctrl) state of the datasets.
+A PNG folder holds drawings named ``TASK.png`` (seed 0) or ``TASK_seed<K>.png``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import re
 import warnings
@@ -90,87 +83,55 @@ def limit_per_task(episodes: list[Episode], per_task: int | None) -> list[Episod
     return kept
 
 
-def _strict_points(points: Any, image_hw: tuple[int, int], target_hw: tuple[int, int], where: str) -> np.ndarray:
+def _strict_points(points: np.ndarray, image_hw: tuple[int, int], target_hw: tuple[int, int], where: str) -> np.ndarray:
     """Drawn points -> model pixels; unlike the data layer, a point outside the drawing is an error.
 
     A drawn trace that leaves its image almost always means a wrong
     ``image_size``, so it is refused rather than clipped.
     """
-    try:
-        pts = np.asarray(points, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise EvalInputError(f"{where}: points must be a list of [x, y] numbers") from None
-    if pts.ndim != 2 or pts.shape[1] != 2:
-        raise EvalInputError(f"{where}: points must be a list of [x, y] pairs, got shape {pts.shape}")
-    if len(pts) < 2:
-        raise EvalInputError(f"{where}: a trace needs at least 2 points, got {len(pts)}")
-    if not np.isfinite(pts).all():
-        raise EvalInputError(f"{where}: points contain NaN/inf")
     frame = camera_lib.Camera(pos=None, mat=None, fovy=None, height=image_hw[0], width=image_hw[1])
-    inside = np.asarray(camera_lib.in_image(frame, pts))
+    inside = np.asarray(camera_lib.in_image(frame, points))
     if not inside.all():
         i = int(np.flatnonzero(~inside)[0])
         raise EvalInputError(
-            f"{where}[{i}] = {pts[i].tolist()} lies outside the {image_hw[1]}x{image_hw[0]} image "
+            f"{where}[{i}] = {points[i].tolist()} lies outside the {image_hw[1]}x{image_hw[0]} image "
             f"(x in [-0.5, {image_hw[1] - 0.5}], y in [-0.5, {image_hw[0] - 0.5}]); check image_size"
         )
     try:
-        return traces.from_points(pts, image_hw, target_hw, source=where)
+        return traces.from_points(points, image_hw, target_hw, source=where)
     except ValueError as err:
         raise EvalInputError(str(err)) from None
 
 
-def parse_trace_json(data: Any, tasks: Sequence[Task], target_hw: tuple[int, int], source: str) -> list[Episode]:
-    """The episodes of a trace document (already decoded JSON); errors name ``source`` and the field."""
-    if not isinstance(data, dict):
-        raise EvalInputError(f'{source}: expected a JSON object {{"image_size": [H, W], "traces": [...]}}')
-    size = data.get("image_size")
-    if (not isinstance(size, list) or len(size) != 2 or not all(isinstance(v, int) and v > 0 for v in size)):
-        raise EvalInputError(f"{source}: image_size must be [H, W] with positive integers, got {size!r}")
-    image_hw = (int(size[0]), int(size[1]))
-    entries = data.get("traces")
-    if not isinstance(entries, list) or not entries:
-        raise EvalInputError(f"{source}: traces must be a non-empty list of {{task, seed | init_state, points}}")
+def episodes_of(trace_file: traces.TraceFile, tasks: Sequence[Task], target_hw: tuple[int, int],
+                source: str) -> list[Episode]:
+    """The episodes of a trace file (``data.traces.TraceFile``), traces at ``target_hw``."""
     out = []
-    for i, entry in enumerate(entries):
+    for i, record in enumerate(trace_file.traces):
         where = f"{source}: traces[{i}]"
-        if not isinstance(entry, dict):
-            raise EvalInputError(f"{where} must be an object with task, seed or init_state, and points")
-        unknown = sorted(set(entry) - {"task", "seed", "init_state", "points"})
-        if unknown:
-            raise EvalInputError(f"{where}: unknown field(s) {unknown}")
-        task = _check_task(entry.get("task"), tasks, f"{where}.task")
-        if "points" not in entry:
-            raise EvalInputError(f"{where}.points is missing")
-        points = _strict_points(entry["points"], image_hw, target_hw, f"{where}.points")
-        init_state = None
-        seed = entry.get("seed", 0)
-        if "init_state" in entry:
-            if "seed" in entry:
-                raise EvalInputError(f"{where}: give either seed or init_state, not both")
-            try:
-                init_state = np.asarray(entry["init_state"], np.float64)
-            except (TypeError, ValueError):
-                init_state = None
-            if init_state is None or init_state.ndim != 1 or not np.isfinite(init_state).all():
-                raise EvalInputError(f"{where}.init_state must be a flat list of finite numbers")
-            seed = 0
-        elif not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-            raise EvalInputError(f"{where}.seed must be a non-negative integer, got {seed!r}")
-        out.append(Episode(task=task, trace=points, image_hw=tuple(target_hw), seed=int(seed), init_state=init_state,
-                           trace_id=f"{os.path.basename(source)}#{i}"))
+        task = _check_task(record.task, tasks, f"{where}.task")
+        points = _strict_points(record.points, trace_file.image_hw, target_hw, f"{where}.points")
+        out.append(Episode(task=task, trace=points, image_hw=tuple(target_hw), seed=record.seed,
+                           init_state=record.init_state, trace_id=f"{os.path.basename(source)}#{i}"))
     return out
 
 
-def load_trace_json(path: str, tasks: Sequence[Task], target_hw: tuple[int, int]) -> list[Episode]:
+def parse_trace_json(data: Any, tasks: Sequence[Task], target_hw: tuple[int, int], source: str) -> list[Episode]:
+    """The episodes of a trace document (already decoded JSON); errors name ``source`` and the field."""
     try:
-        with open(path) as f:
-            data = json.load(f)
-    except OSError as err:
-        raise EvalInputError(f"{path}: cannot read the trace file ({err.strerror})") from None
-    except ValueError as err:
-        raise EvalInputError(f"{path}: not valid JSON ({err})") from None
-    return parse_trace_json(data, tasks, target_hw, path)
+        trace_file = traces.parse_trace_file(data, source)
+    except traces.TraceFileError as err:
+        raise EvalInputError(str(err)) from None
+    return episodes_of(trace_file, tasks, target_hw, source)
+
+
+def load_trace_json(path: str, tasks: Sequence[Task], target_hw: tuple[int, int]) -> list[Episode]:
+    """The episodes of a trace file (``--traces FILE.json``; written by ``data.traces.write_trace_file``)."""
+    try:
+        trace_file = traces.read_trace_file(path)
+    except traces.TraceFileError as err:
+        raise EvalInputError(str(err)) from None
+    return episodes_of(trace_file, tasks, target_hw, path)
 
 
 _PNG_NAME = re.compile(r"^(?P<task>.+?)(?:_seed(?P<seed>\d+))?\.png$", re.IGNORECASE)

@@ -24,7 +24,6 @@ a coarse intent (4 to 7 clicks) that a policy has to turn into motion.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import sys
@@ -36,6 +35,7 @@ import mujoco
 import numpy as np
 import tyro
 
+from sva_jax.data import traces
 from sva_jax.sim import camera as camera_lib
 from sva_jax.sim import env as env_lib
 from sva_jax.suite import categories, get_suite, scenes
@@ -104,15 +104,17 @@ def sketch_task(env: env_lib.TabletopEnv, task: Task, seed: int, image_hw: tuple
     return out
 
 
-def sketch_traces(suite: str = "tiny", seeds: Sequence[int] = SEEDS, image_hw: tuple[int, int] = IMAGE_HW) -> dict:
-    """The whole trace document (the ``--traces FILE`` format) for a suite."""
-    entries = []
+def sketch_traces(suite: str = "tiny", seeds: Sequence[int] = SEEDS,
+                  image_hw: tuple[int, int] = IMAGE_HW) -> traces.TraceFile:
+    """The whole trace file (the ``--traces FILE`` format) for a suite."""
+    records = []
     for _, scene_tasks in scenes(get_suite(suite)).items():
         env = env_lib.TabletopEnv(scene_tasks, env_lib.EnvConfig(image_size=tuple(image_hw), render=False))
         for task in scene_tasks:
             for seed in seeds:
-                entries.append({"task": task.name, "seed": int(seed), "points": sketch_task(env, task, seed, image_hw)})
-    return {"image_size": [int(image_hw[0]), int(image_hw[1])], "traces": entries}
+                points = np.asarray(sketch_task(env, task, seed, image_hw), np.float64)
+                records.append(traces.TraceRecord(task=task.name, points=points, seed=int(seed)))
+    return traces.TraceFile(image_hw=(int(image_hw[0]), int(image_hw[1])), traces=tuple(records))
 
 
 def default_path(suite: str) -> str:
@@ -121,23 +123,22 @@ def default_path(suite: str) -> str:
 
 def check_human_traces(path: str, suite: str = "tiny", seeds: Sequence[int] = SEEDS) -> list[str]:
     """Problems with a human-trace file (empty = fine): parse errors, coverage of tasks x seeds, click counts."""
-    from sva_jax.eval.episodes import EvalInputError, load_trace_json
+    from sva_jax.eval.episodes import EvalInputError, episodes_of
 
     tasks = get_suite(suite)
     try:
-        with open(path) as f:
-            raw = json.load(f)
-        episodes = load_trace_json(path, tasks, tuple(raw["image_size"]))
-    except (OSError, ValueError, KeyError, EvalInputError) as err:
-        return [f"{path}: {err}"]
+        trace_file = traces.read_trace_file(path)
+        episodes = episodes_of(trace_file, tasks, trace_file.image_hw, path)
+    except (traces.TraceFileError, EvalInputError) as err:
+        return [str(err)]
     problems = []
     have = {(e.task, e.seed) for e in episodes}
     for t in tasks:
         for s in seeds:
             if (t.name, s) not in have:
                 problems.append(f"{path}: no trace for task {t.name!r} seed {s}")
-    for i, entry in enumerate(raw["traces"]):
-        n = len(entry["points"])
+    for i, record in enumerate(trace_file.traces):
+        n = len(record.points)
         if not MIN_POINTS <= n <= MAX_POINTS:
             problems.append(f"{path}: traces[{i}] has {n} points; a sketch has {MIN_POINTS} to {MAX_POINTS} clicks")
     return problems
@@ -153,28 +154,17 @@ class SketchConfig:
 def main(argv: Sequence[str] | None = None) -> None:
     cfg = tyro.cli(SketchConfig, args=argv, prog="python -m sva_jax.eval.sketch")
     path = cfg.out or default_path(cfg.suite)
-    doc = sketch_traces(cfg.suite)
+    fresh = sketch_traces(cfg.suite)
     if cfg.check:
         problems = check_human_traces(path, cfg.suite)
-        if not problems:
-            with open(path) as f:
-                if json.load(f) != doc:
-                    problems.append(f"{path}: differs from a fresh sketch (rerun without --check to rewrite it)")
+        if not problems and traces.read_trace_file(path).to_json() != fresh.to_json():
+            problems.append(f"{path}: differs from a fresh sketch (rerun without --check to rewrite it)")
         for p in problems:
             print(p, file=sys.stderr)
         raise SystemExit(1 if problems else 0)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(_compact_json(doc))
-    os.replace(tmp, path)
-    print(f"wrote {len(doc['traces'])} traces to {path}")
-
-
-def _compact_json(doc: dict) -> str:
-    """One trace per line: readable and diff-friendly."""
-    lines = [json.dumps(e, separators=(", ", ": ")) for e in doc["traces"]]
-    return '{"image_size": %s,\n "traces": [\n  %s\n ]}\n' % (json.dumps(doc["image_size"]), ",\n  ".join(lines))
+    traces.write_trace_file(path, fresh)
+    print(f"wrote {len(fresh.traces)} traces to {path}")
 
 
 if __name__ == "__main__":
