@@ -80,6 +80,17 @@ def test_trace_error_is_zero_on_the_trace_and_large_for_half_a_path():
     assert err["trace_error"][2] > err["trace_error"][1]
 
 
+def test_eval_trace_errors_are_the_metrics_trace_function_per_episode():
+    rng = np.random.default_rng(0)
+    paths = [rng.uniform(0, 30, (n, 2)) for n in (1, 7)]  # padded into one batch: lengths and masks differ
+    trace_list = [rng.uniform(0, 30, (n, 2)) for n in (5, 2)]
+    got = eval_metrics.trace_errors(paths, trace_list, num_resample=16)
+    for k, (p, t) in enumerate(zip(paths, trace_list)):
+        want = metrics_lib.trace_errors(p, t, num_resample=16)
+        for name in ("trace_error", "path_to_trace", "trace_to_path"):
+            assert got[name][k] == pytest.approx(float(getattr(want, name)), rel=1e-5, abs=1e-5)
+
+
 def test_wilson_intervals_and_summary():
     lo, hi = wilson_interval(5, 10)
     assert abs(lo - 0.2366) < 1e-3 and abs(hi - 0.7634) < 1e-3
@@ -348,6 +359,18 @@ def test_held_out_run_writes_every_output(bundle_run):
     np.testing.assert_allclose(annotation_polylines(trace_msg)[0][0], results.episodes[0].trace, atol=1e-4)
     per_episode = [m for t, _, m in messages if t == "/eval/episodes"]
     assert len(per_episode) == len(TASKS) and not any(m["success"] for m in per_episode)
+
+
+@pytest.mark.slow
+def test_reported_trace_error_is_the_metrics_trace_function(bundle_run):
+    results, out, _, _, _ = bundle_run
+    with open(os.path.join(out, "metrics.json")) as f:
+        reported = json.load(f)["episodes"]
+    assert len(reported) == len(results.episodes)
+    for e, doc in zip(results.episodes, reported):
+        want = metrics_lib.trace_errors(e.path, e.trace, num_resample=EvalConfig().trace_resample)
+        for name in ("trace_error", "path_to_trace", "trace_to_path"):
+            assert doc[name] == pytest.approx(float(getattr(want, name)), rel=1e-5), name
 
 
 @pytest.mark.slow

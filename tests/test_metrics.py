@@ -131,6 +131,17 @@ def test_resampling_removes_dwell_weighting():
     assert bool(np.all(np.asarray(m)))
 
 
+def test_resampling_places_query_points_but_measures_to_the_original_corners():
+    corner = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+    s = np.linspace(0.0, 1.0, 41)[:, None]
+    along = np.concatenate([corner[0] + s * (corner[1] - corner[0]), corner[1] + s * (corner[2] - corner[1])])
+    # 4 points by arc length miss the corner; a polyline through them would cut it by ~2.4 px.
+    e = trace.trace_errors(along, corner, num_resample=4)
+    assert float(e.trace_error) == pytest.approx(0.0, abs=1e-5)
+    assert float(e.trace_error) == pytest.approx(0.5 * (float(e.path_to_trace) + float(e.trace_to_path)))
+    assert float(trace.trace_following_error(along, corner, num_resample=4)) == float(e.trace_error)
+
+
 # ------------------------------------------------------------------------------ action
 
 

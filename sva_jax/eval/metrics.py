@@ -1,7 +1,7 @@
 """Evaluation metrics assembled from sva_jax.metrics: trace errors of variable-length paths, summaries.
 
 Nothing here re-derives a metric: trace following is
-``metrics.trace`` (resampled by arc length, both directions), success rates
+``metrics.trace.trace_errors`` (arc-length query points, both directions), success rates
 are ``metrics.success`` (Wilson intervals). This module pads, batches and
 aggregates them over episodes.
 """
@@ -32,30 +32,22 @@ def _pad(curves: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def trace_errors(paths: Sequence[np.ndarray], traces: Sequence[np.ndarray], num_resample: int = 64) -> dict[str, np.ndarray]:
-    """Per-episode trace-following error and its two directions, in pixels.
+    """Per-episode ``metrics.trace_errors`` of variable-length curves, in pixels.
 
-    ``path_to_trace`` = mean distance from ``num_resample`` points spaced
-    equally by arc length along the path to the trace polyline;
-    ``trace_to_path`` = the same from points along the trace to the path
-    polyline; ``trace_error`` = their mean (the definition of
-    ``metrics.trace_following_error``). Resampling only places the query
-    points (so a place where the arm dwelt, or where the drawer clicked
-    densely, does not weigh more); distances go to the original polylines,
-    so a sparse trace's corners are not cut. A path that stops halfway has a
-    large ``trace_to_path``; one that never moves is a single point.
+    ``trace_error``, ``path_to_trace`` and ``trace_to_path`` (B,) float64 are
+    the fields of :func:`sva_jax.metrics.trace_errors` with ``num_resample``
+    query points per direction; this only pads the curves into one batch.
+    A path that stops halfway has a large ``trace_to_path``; one that never
+    moves is a single point.
     """
     if len(paths) != len(traces):
         raise ValueError(f"{len(paths)} paths but {len(traces)} traces")
     if not paths:
-        return {k: np.zeros((0,)) for k in ("trace_error", "path_to_trace", "trace_to_path")}
+        return {k: np.zeros((0,)) for k in metrics_lib.TraceErrors._fields}
     p, pm = _pad(paths)
     t, tm = _pad(traces)
-    resample = jax.vmap(lambda x, m: metrics_lib.resample_polyline(x, m, num_resample))
-    rp, rpm = resample(jnp.asarray(p), jnp.asarray(pm))
-    rt, rtm = resample(jnp.asarray(t), jnp.asarray(tm))
-    forward = np.asarray(metrics_lib.batched_directed_trace_error(rp, jnp.asarray(t), rpm, jnp.asarray(tm)), np.float64)
-    backward = np.asarray(metrics_lib.batched_directed_trace_error(rt, jnp.asarray(p), rtm, jnp.asarray(pm)), np.float64)
-    return {"trace_error": 0.5 * (forward + backward), "path_to_trace": forward, "trace_to_path": backward}
+    errors = metrics_lib.batched_trace_errors(p, t, pm, tm, num_resample=num_resample)
+    return {k: np.asarray(v, np.float64) for k, v in errors._asdict().items()}
 
 
 def _mean(values: Sequence[float]) -> float:

@@ -14,11 +14,14 @@ from sva_jax.metrics.i3d import (
 )
 from sva_jax.metrics.success import SuccessRate, SuccessReport, success_report, wilson_interval
 from sva_jax.metrics.trace import (
+    TraceErrors,
     batched_directed_trace_error,
+    batched_trace_errors,
     batched_trace_following_error,
     directed_trace_error,
     point_to_polyline_distances,
     resample_polyline,
+    trace_errors,
     trace_following_error,
 )
 from sva_jax.metrics.video import (
@@ -42,8 +45,10 @@ __all__ = [
     "I3D",
     "SuccessRate",
     "SuccessReport",
+    "TraceErrors",
     "action_mse",
     "batched_directed_trace_error",
+    "batched_trace_errors",
     "batched_trace_following_error",
     "convert_i3d_torch_to_npz",
     "directed_trace_error",
@@ -67,6 +72,7 @@ __all__ = [
     "ssim_per_frame",
     "success_report",
     "torch_state_dict_to_variables",
+    "trace_errors",
     "trace_following_error",
     "wilson_interval",
 ]

@@ -8,7 +8,9 @@ averaged with the mean distance from trace points to the executed polyline
 would score a path that stops halfway as perfect.
 
 Distances are to polyline *segments*, not to vertices, so sparse traces are
-not penalised for their sampling. Padded inputs carry a validity mask; a
+not penalised for their sampling. This module is the one definition: the
+evaluation harness reports :func:`trace_errors` (through
+``eval.metrics.trace_errors``, which only pads variable-length curves). Padded inputs carry a validity mask; a
 segment counts when both of its end points are valid (pad at the end, or
 resample first if a mask has holes). Everything is jnp and jit-able.
 """
@@ -16,7 +18,7 @@ resample first if a mask has holes). Everything is jnp and jit-able.
 from __future__ import annotations
 
 import functools
-from typing import Any, Optional
+from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -103,7 +105,40 @@ def directed_trace_error(
     return jnp.where(ok, total / jnp.maximum(count, 1), jnp.nan)
 
 
+class TraceErrors(NamedTuple):
+    """The trace-following error and its two directions, in pixels (NaN where a curve has no valid point)."""
+
+    trace_error: Array  # 0.5 * (path_to_trace + trace_to_path)
+    path_to_trace: Array  # how far the executed path strays from the trace
+    trace_to_path: Array  # how much of the trace the path leaves uncovered
+
+
 @functools.partial(jax.jit, static_argnames=("num_resample",))
+def trace_errors(
+    path: Array,
+    trace: Array,
+    path_mask: Optional[Array] = None,
+    trace_mask: Optional[Array] = None,
+    num_resample: Optional[int] = None,
+) -> TraceErrors:
+    """Symmetric trace-following error 0.5 * (path->trace + trace->path) and its two terms.
+
+    ``num_resample``: if set, the query points of each direction are that
+    many points equally spaced by arc length along the source curve (see
+    ``resample_polyline``), so a place where the arm dwelt, or where a drawing
+    was clicked densely, does not weigh more; distances still go to the
+    original polylines, so a sparse trace's corners are not cut. Without it
+    the query points are the curves' own points.
+    """
+    path_q, path_qm, trace_q, trace_qm = path, path_mask, trace, trace_mask
+    if num_resample is not None:
+        path_q, path_qm = resample_polyline(path, path_mask, num_resample)
+        trace_q, trace_qm = resample_polyline(trace, trace_mask, num_resample)
+    forward = directed_trace_error(path_q, trace, path_qm, trace_mask)
+    backward = directed_trace_error(trace_q, path, trace_qm, path_mask)
+    return TraceErrors(0.5 * (forward + backward), forward, backward)
+
+
 def trace_following_error(
     path: Array,
     trace: Array,
@@ -111,20 +146,29 @@ def trace_following_error(
     trace_mask: Optional[Array] = None,
     num_resample: Optional[int] = None,
 ) -> Array:
-    """Symmetric trace-following error in pixels: 0.5 * (path->trace + trace->path).
-
-    ``num_resample``: if set, both curves are first resampled to that many
-    points equally spaced by arc length (see ``resample_polyline``).
-    """
-    if num_resample is not None:
-        path, path_mask = resample_polyline(path, path_mask, num_resample)
-        trace, trace_mask = resample_polyline(trace, trace_mask, num_resample)
-    forward = directed_trace_error(path, trace, path_mask, trace_mask)
-    backward = directed_trace_error(trace, path, trace_mask, path_mask)
-    return 0.5 * (forward + backward)
+    """Symmetric trace-following error in pixels: the ``trace_error`` of :func:`trace_errors`."""
+    return trace_errors(path, trace, path_mask, trace_mask, num_resample).trace_error
 
 
 @functools.partial(jax.jit, static_argnames=("num_resample",))
+def batched_trace_errors(
+    paths: Array,
+    traces: Array,
+    path_masks: Optional[Array] = None,
+    trace_masks: Optional[Array] = None,
+    num_resample: Optional[int] = None,
+) -> TraceErrors:
+    """:func:`trace_errors` per episode (each field (B,)) for padded paths (B,N,2), traces (B,M,2), masks (B,N), (B,M)."""
+    paths = jnp.asarray(paths, dtype=jnp.float32)
+    traces = jnp.asarray(traces, dtype=jnp.float32)
+    if path_masks is None:
+        path_masks = jnp.ones(paths.shape[:2], dtype=bool)
+    if trace_masks is None:
+        trace_masks = jnp.ones(traces.shape[:2], dtype=bool)
+    fn = functools.partial(trace_errors, num_resample=num_resample)
+    return jax.vmap(fn)(paths, traces, path_masks, trace_masks)
+
+
 def batched_trace_following_error(
     paths: Array,
     traces: Array,
@@ -132,15 +176,8 @@ def batched_trace_following_error(
     trace_masks: Optional[Array] = None,
     num_resample: Optional[int] = None,
 ) -> Array:
-    """Per-episode symmetric error (B,) for padded paths (B,N,2) and traces (B,M,2) with masks (B,N), (B,M)."""
-    paths = jnp.asarray(paths, dtype=jnp.float32)
-    traces = jnp.asarray(traces, dtype=jnp.float32)
-    if path_masks is None:
-        path_masks = jnp.ones(paths.shape[:2], dtype=bool)
-    if trace_masks is None:
-        trace_masks = jnp.ones(traces.shape[:2], dtype=bool)
-    fn = functools.partial(trace_following_error, num_resample=num_resample)
-    return jax.vmap(fn)(paths, traces, path_masks, trace_masks)
+    """Per-episode symmetric error (B,): the ``trace_error`` of :func:`batched_trace_errors`."""
+    return batched_trace_errors(paths, traces, path_masks, trace_masks, num_resample).trace_error
 
 
 @jax.jit
