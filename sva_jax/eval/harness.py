@@ -44,7 +44,7 @@ from sva_jax.suite.task import Task
 Array = Any
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
 class EpisodeResult:
     index: int  # position in the episode list given to evaluate
     task: str
@@ -69,7 +69,7 @@ class EpisodeResult:
         }
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True, eq=False)
 class EvalResults:
     policy: str
     suite: str
@@ -197,14 +197,38 @@ def _video_worlds(episodes: Sequence[Episode], members: Sequence[int], per_task:
     return np.asarray(picked, np.int32)
 
 
-def evaluate(policy_or_bundle, episodes: Sequence[Episode], cfg: EvalConfig = EvalConfig()) -> EvalResults:
-    """Run every episode closed loop (one batch per scene) and score success and trace following.
+@dataclasses.dataclass(frozen=True, eq=False)
+class _SceneInputs:
+    """One scene's batch: its episodes (``members``, indices into the episode list) as worlds."""
 
-    ``policy_or_bundle``: a ``PolicyBundle``, an :class:`EvalPolicy` or "expert".
-    ``cfg.suite`` names the tasks' suite (default: the bundle's). Pure
-    computation: nothing is written (see :func:`sva_jax.eval.outputs.write_outputs`).
-    """
-    policy = as_eval_policy(policy_or_bundle, (cfg.image_size, cfg.image_size), cfg.execute_steps)
+    index: int  # position of the scene in the suite (seeds its policy sampling)
+    name: str
+    env: env_lib.TabletopEnv
+    members: list[int]
+    task_ids: np.ndarray  # (B,) int32
+    qpos: np.ndarray  # (B, nq) float32
+    task_batch: Any  # env.task_batch, max_steps capped by EvalConfig.max_steps
+    trace_img: Array  # (B, H, W, 3) float32 in [-1, 1]
+    lang: Array  # (B, D) float32
+    video_worlds: np.ndarray  # world indices whose frames are kept
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _SceneRollout:
+    """What one scene's closed-loop run produced, per world."""
+
+    members: list[int]
+    success: np.ndarray  # (B,) bool
+    steps: np.ndarray  # (B,) control steps taken
+    limits: np.ndarray  # (B,) step limits
+    paths: list[np.ndarray]  # (steps + 1, 2) executed EE pixels, start included
+    frames: dict[int, np.ndarray]  # episode index -> (steps + 1, H, W, 3) uint8
+    compile_s: float
+    replans: int
+
+
+def _check_inputs(policy: EvalPolicy, episodes: Sequence[Episode], cfg: EvalConfig) -> tuple[str, Sequence[Task]]:
+    """(suite name, its tasks) once every episode is known to fit the policy and the suite."""
     suite = cfg.suite or (policy.bundle.suite if policy.bundle is not None else None)
     if suite is None:
         raise EvalInputError("no suite: set EvalConfig.suite (--suite)")
@@ -224,86 +248,126 @@ def evaluate(policy_or_bundle, episodes: Sequence[Episode], cfg: EvalConfig = Ev
                                  f"{sorted(by_name)}")
         if tuple(e.image_hw) != policy.image_hw:
             raise EvalInputError(f"{e.trace_id or e.task}: trace is at {e.image_hw}, the policy sees {policy.image_hw}")
+    return suite, suite_tasks
 
-    results: list[EpisodeResult | None] = [None] * len(episodes)
-    frames: dict[int, np.ndarray] = {}
-    # Compilation is done ahead of time (lower + compile) and timed apart, so run_s is the rollout wall time
-    # a user sees once the programs exist (host work and device-to-host copies included).
-    timing = {"compile_s": 0.0, "run_s": 0.0, "replans": 0, "worlds": len(episodes)}
-    t0 = time.perf_counter()
-    scene_groups = scenes(suite_tasks)
-    for scene_index, (scene_name, scene_tasks) in enumerate(scene_groups.items()):
+
+def _scene_inputs(policy: EvalPolicy, episodes: Sequence[Episode], suite_tasks: Sequence[Task],
+                  cfg: EvalConfig) -> list[_SceneInputs]:
+    """One batch per scene that has episodes: start states, step limits, trace images, instructions."""
+    by_name = {t.name: t for t in suite_tasks}
+    h, w = policy.image_hw
+    out = []
+    for index, (scene_name, scene_tasks) in enumerate(scenes(suite_tasks).items()):
         members = [i for i, e in enumerate(episodes) if by_name[e.task].scene == scene_name]
         if not members:
             continue
         env = scene_env(tuple(scene_tasks), policy.image_hw, cfg.shadows)
         task_ids = np.array([env.task_index(episodes[i].task) for i in members], np.int32)
-        qpos = np.stack([initial_qpos(env, episodes[i], tid) for i, tid in zip(members, task_ids)])
         task_batch = env.task_batch(task_ids.tolist())
         if cfg.max_steps is not None:
             task_batch = dataclasses.replace(task_batch, max_steps=jnp.minimum(task_batch.max_steps, cfg.max_steps))
-        limits = np.asarray(task_batch.max_steps)
-        video_worlds = _video_worlds(episodes, members, cfg.videos_per_task)
-        replan, ring = _make_replan(env, policy, cfg.execute_steps, video_worlds)
-        h, w = policy.image_hw
-        thickness = policy.window.trace_thickness
         trace_img = loader.images_to_float(np.stack(
-            [traces.render_uint8(episodes[i].trace, h, w, thickness) for i in members]))
-        lang = jnp.asarray(policy.embed_language([by_name[episodes[i].task].language for i in members]), jnp.float32)
+            [traces.render_uint8(episodes[i].trace, h, w, policy.window.trace_thickness) for i in members]))
+        lang = policy.embed_language([by_name[episodes[i].task].language for i in members])
+        out.append(_SceneInputs(
+            index=index, name=scene_name, env=env, members=members, task_ids=task_ids,
+            qpos=np.stack([initial_qpos(env, episodes[i], tid) for i, tid in zip(members, task_ids)]),
+            task_batch=task_batch, trace_img=trace_img, lang=jnp.asarray(lang, jnp.float32),
+            video_worlds=_video_worlds(episodes, members, cfg.videos_per_task)))
+    return out
 
-        start, compile_s = _compile(_start_fn(env), jnp.asarray(qpos), task_batch)
-        timing["compile_s"] += compile_s
-        state, frame0 = start(jnp.asarray(qpos), task_batch)
-        ring_frames = jnp.broadcast_to(frame0[:, None], (len(members), ring) + frame0.shape[1:])
-        carry = policy.init(env, task_ids)
-        loop = (state, ring_frames, carry, jnp.int32(0))
-        paths = [[p] for p in np.asarray(state.obs["ee_pixel"])]
-        video = {int(v): [np.asarray(frame0[v])] for v in video_worlds}
-        key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), scene_index)
-        replan, compile_s = _compile(replan, loop, trace_img, lang, key)
-        timing["compile_s"] += compile_s
-        num_replans = int(math.ceil(int(limits.max()) / cfg.execute_steps))
-        bar = tqdm(range(num_replans), desc=f"eval {scene_name} ({len(members)} worlds)", unit="replan",
-                   file=sys.stderr, disable=not cfg.progress)
-        out = {"done": np.asarray(state.done), "success": np.asarray(state.success), "step": np.asarray(state.step)}
-        for r in bar:
-            loop, out = replan(loop, trace_img, lang, jax.random.fold_in(key, r))
-            out = jax.device_get(out)
-            active = out["active"]  # (E, B)
-            for b in range(len(members)):
-                steps_taken = active[:, b]
-                if steps_taken.any():
-                    paths[b].extend(out["ee_pixel"][steps_taken, b])
-            for k, v in enumerate(video_worlds):
-                taken = active[:, v]
-                video[int(v)].extend(out["video"][taken, k])
-            timing["replans"] += 1
-            bar.set_postfix(done=f"{int(out['done'].sum())}/{len(members)}", success=int(out["success"].sum()))
-            if out["done"].all():
-                break
-        bar.close()
-        for b, i in enumerate(members):
-            e = episodes[i]
-            results[i] = EpisodeResult(
-                index=i, task=e.task, trace_id=e.trace_id, seed=e.seed, repeat=e.repeat,
-                success=bool(out["success"][b]), steps=int(out["step"][b]), max_steps=int(limits[b]),
-                trace_error=float("nan"), path_to_trace=float("nan"), trace_to_path=float("nan"),
-                path=np.asarray(paths[b], np.float32), trace=np.asarray(e.trace, np.float32),
-            )
-        for v in video_worlds:
-            frames[members[int(v)]] = np.stack(video[int(v)])
-    timing["run_s"] = time.perf_counter() - t0 - timing["compile_s"]
-    timing["control_steps"] = int(sum(r.steps for r in results))
-    timing["episodes_per_s"] = len(results) / max(timing["run_s"], 1e-9)
 
-    errors = eval_metrics.trace_errors([r.path for r in results], [r.trace for r in results], cfg.trace_resample)
-    for k, r in enumerate(results):
-        r.trace_error = float(errors["trace_error"][k])
-        r.path_to_trace = float(errors["path_to_trace"][k])
-        r.trace_to_path = float(errors["trace_to_path"][k])
-    env0 = scene_env(tuple(scene_groups[by_name[episodes[0].task].scene]), policy.image_hw, cfg.shadows)
-    control_dt = float(env0.config.physics.timestep * env0.config.physics.substeps)
+def _rollout_scene(policy: EvalPolicy, scene: _SceneInputs, cfg: EvalConfig) -> _SceneRollout:
+    """Compile (timed apart) and run one scene's batch until every world is done or at its step limit."""
+    env, n = scene.env, len(scene.members)
+    key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), scene.index)
+    qpos = jnp.asarray(scene.qpos)
+    start, start_compile_s = _compile(_start_fn(env), qpos, scene.task_batch)
+    state, frame0 = start(qpos, scene.task_batch)
+    replan, ring = _make_replan(env, policy, cfg.execute_steps, scene.video_worlds)
+    ring_frames = jnp.broadcast_to(frame0[:, None], (n, ring) + frame0.shape[1:])
+    loop = (state, ring_frames, policy.init(env, scene.task_ids), jnp.int32(0))
+    replan, replan_compile_s = _compile(replan, loop, scene.trace_img, scene.lang, key)
+    paths = [[p] for p in np.asarray(state.obs["ee_pixel"])]
+    video = {int(v): [np.asarray(frame0[v])] for v in scene.video_worlds}
+    limits = np.asarray(scene.task_batch.max_steps)
+    out = {"success": np.asarray(state.success), "step": np.asarray(state.step)}
+    bar = tqdm(range(int(math.ceil(int(limits.max()) / cfg.execute_steps))), unit="replan", file=sys.stderr,
+               desc=f"eval {scene.name} ({n} worlds)", disable=not cfg.progress)
+    replans = 0
+    for r in bar:
+        loop, out = replan(loop, scene.trace_img, scene.lang, jax.random.fold_in(key, r))
+        out = jax.device_get(out)
+        _append_steps(out, paths, video, scene.video_worlds)
+        replans += 1
+        bar.set_postfix(done=f"{int(out['done'].sum())}/{n}", success=int(out["success"].sum()))
+        if out["done"].all():
+            break
+    bar.close()
+    return _SceneRollout(
+        members=scene.members, success=np.asarray(out["success"], bool), steps=np.asarray(out["step"]),
+        limits=limits, paths=[np.asarray(p, np.float32) for p in paths],
+        frames={scene.members[v]: np.stack(f) for v, f in video.items()},
+        compile_s=start_compile_s + replan_compile_s, replans=replans)
+
+
+def _append_steps(out: dict, paths: list[list], video: dict[int, list], video_worlds: np.ndarray) -> None:
+    """Add a replanning step's executed steps (``out["active"]`` (E, B)) to the worlds' paths and videos."""
+    active = out["active"]
+    for b in range(len(paths)):
+        if active[:, b].any():
+            paths[b].extend(out["ee_pixel"][active[:, b], b])
+    for k, v in enumerate(video_worlds):
+        video[int(v)].extend(out["video"][active[:, v], k])
+
+
+def _episode_results(episodes: Sequence[Episode], rollouts: Sequence[_SceneRollout],
+                     num_resample: int) -> list[EpisodeResult]:
+    """Every episode's result, in the order of ``episodes``, scored with ``eval.metrics.trace_errors``."""
+    world = {i: (r, b) for r in rollouts for b, i in enumerate(r.members)}
+    order = range(len(episodes))
+    paths = [world[i][0].paths[world[i][1]] for i in order]
+    trace_arrays = [np.asarray(e.trace, np.float32) for e in episodes]
+    errors = eval_metrics.trace_errors(paths, trace_arrays, num_resample)
+    results = []
+    for i in order:
+        r, b = world[i]
+        e = episodes[i]
+        results.append(EpisodeResult(
+            index=i, task=e.task, trace_id=e.trace_id, seed=e.seed, repeat=e.repeat,
+            success=bool(r.success[b]), steps=int(r.steps[b]), max_steps=int(r.limits[b]),
+            trace_error=float(errors["trace_error"][i]), path_to_trace=float(errors["path_to_trace"][i]),
+            trace_to_path=float(errors["trace_to_path"][i]), path=paths[i], trace=trace_arrays[i]))
+    return results
+
+
+def _timing(rollouts: Sequence[_SceneRollout], results: Sequence[EpisodeResult], wall_s: float) -> dict:
+    """Compilation apart from the rollout wall time a user sees once the programs exist (host work included)."""
+    compile_s = float(sum(r.compile_s for r in rollouts))
+    run_s = wall_s - compile_s
+    return {"compile_s": compile_s, "run_s": run_s, "replans": int(sum(r.replans for r in rollouts)),
+            "worlds": len(results), "control_steps": int(sum(r.steps for r in results)),
+            "episodes_per_s": len(results) / max(run_s, 1e-9)}
+
+
+def evaluate(policy_or_bundle, episodes: Sequence[Episode], cfg: EvalConfig = EvalConfig()) -> EvalResults:
+    """Run every episode closed loop (one batch per scene) and score success and trace following.
+
+    ``policy_or_bundle``: a ``PolicyBundle``, an :class:`EvalPolicy` or "expert".
+    ``cfg.suite`` names the tasks' suite (default: the bundle's). Pure
+    computation: nothing is written (see :func:`sva_jax.eval.outputs.write_outputs`).
+    """
+    policy = as_eval_policy(policy_or_bundle, (cfg.image_size, cfg.image_size), cfg.execute_steps)
+    suite, suite_tasks = _check_inputs(policy, episodes, cfg)
+    t0 = time.perf_counter()
+    batches = _scene_inputs(policy, episodes, suite_tasks, cfg)
+    rollouts = [_rollout_scene(policy, scene, cfg) for scene in batches]
+    wall_s = time.perf_counter() - t0
+    results = _episode_results(episodes, rollouts, cfg.trace_resample)
+    physics = batches[0].env.config.physics
     return EvalResults(
-        policy=policy.name, suite=suite, image_hw=policy.image_hw, control_dt=control_dt, episodes=results,
-        frames=frames, metrics=eval_metrics.summarize(results), timing=timing,
+        policy=policy.name, suite=suite, image_hw=policy.image_hw,
+        control_dt=float(physics.timestep * physics.substeps), episodes=results,
+        frames={i: f for r in rollouts for i, f in r.frames.items()}, metrics=eval_metrics.summarize(results),
+        timing=_timing(rollouts, results, wall_s),
     )
