@@ -4,6 +4,7 @@ Two MJX replanning steps are compiled (expert and a stand-in PolicyBundle),
 both at 32x32 with six worlds, so they share the env and its reset + render.
 """
 
+import dataclasses
 import json
 import sys
 import os
@@ -14,7 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sva_jax.data import hdf5
+from sva_jax import metrics as metrics_lib
+from sva_jax.data import hdf5, traces
 from sva_jax.data.windows import ActionStats, WindowSpec
 from sva_jax.eval import EvalConfig, EvalInputError, Episode, cli, harness, sketch
 from sva_jax.eval import episodes as episodes_lib
@@ -78,6 +80,17 @@ def test_trace_error_is_zero_on_the_trace_and_large_for_half_a_path():
     assert err["trace_error"][2] > err["trace_error"][1]
 
 
+def test_eval_trace_errors_are_the_metrics_trace_function_per_episode():
+    rng = np.random.default_rng(0)
+    paths = [rng.uniform(0, 30, (n, 2)) for n in (1, 7)]  # padded into one batch: lengths and masks differ
+    trace_list = [rng.uniform(0, 30, (n, 2)) for n in (5, 2)]
+    got = eval_metrics.trace_errors(paths, trace_list, num_resample=16)
+    for k, (p, t) in enumerate(zip(paths, trace_list)):
+        want = metrics_lib.trace_errors(p, t, num_resample=16)
+        for name in ("trace_error", "path_to_trace", "trace_to_path"):
+            assert got[name][k] == pytest.approx(float(getattr(want, name)), rel=1e-5, abs=1e-5)
+
+
 def test_wilson_intervals_and_summary():
     lo, hi = wilson_interval(5, 10)
     assert abs(lo - 0.2366) < 1e-3 and abs(hi - 0.7634) < 1e-3
@@ -102,6 +115,20 @@ def test_history_layout_renders_only_steps_a_history_can_use():
 
 
 # ----------------------------------------------------------------------------- (3) trace input and bad input
+
+
+def test_trace_file_written_by_data_traces_loads_in_traces_option(tmp_path):
+    path = str(tmp_path / "mine.json")
+    drawn = np.array([[10.0, 100.0], [64.5, 60.0], [120.0, 20.0]])
+    traces.save_points_json(path, drawn, (128, 128), task="turn_on_the_stove", seed=1)
+    cfg = EvalConfig(policy="expert", suite="tiny", traces=path)
+    (ep,) = cli.build_episodes(cfg, "tiny", HW, None)
+    assert (ep.task, ep.seed, ep.init_state, ep.trace_id) == ("turn_on_the_stove", 1, None, "mine.json#0")
+    np.testing.assert_allclose(ep.trace, camera_lib.rescale_pixels(drawn, (128, 128), HW), atol=1e-5)
+    human = traces.read_trace_file(episodes_lib.human_traces_path("tiny"))
+    traces.write_trace_file(path, human)
+    eps = cli.build_episodes(dataclasses.replace(cfg, traces_per_task=1), "tiny", HW, None)
+    assert sorted(e.task for e in eps) == sorted(TASK_NAMES)
 
 
 def test_trace_json_is_rescaled_and_validated(tmp_path):
@@ -151,7 +178,10 @@ def test_human_traces_are_valid_and_reproducible():
     assert sketch.check_human_traces(path, "tiny") == []
     with open(path) as f:
         shipped = json.load(f)
-    assert shipped == sketch.sketch_traces("tiny")  # regenerating gives the shipped file
+    fresh = sketch.sketch_traces("tiny")
+    assert shipped == fresh.to_json()  # regenerating gives the shipped file, byte for byte
+    with open(path) as f:
+        assert f.read() == traces.format_trace_file(fresh)
     assert all(3 <= len(e["points"]) <= 8 for e in shipped["traces"])
 
 
@@ -241,7 +271,7 @@ def _write_held_out(env, data_dir):
             ee_pixel = (np.array([10.0, 12.0]) + s * np.array([40.0, 30.0 - 4 * k])).astype(np.float32)
             images = np.full((STEPS, *DATA_HW, 3), 40 * k + 20 * d, np.uint8)
             actions = rng.uniform(-1, 1, (STEPS, 7)).astype(np.float32)
-            eps.append(hdf5.Episode(images=images, ee_pixel=ee_pixel, actions=actions, states=states))
+            eps.append(hdf5.DemoArrays(images=images, ee_pixel=ee_pixel, actions=actions, states=states))
         actions_by_task[task.name] = [e.actions for e in eps]
         hdf5.write_episodes(os.path.join(data_dir, f"{task.name}_demo.hdf5"), eps,
                             hdf5.DatasetAttrs(language=task.language, task_name=task.name),
@@ -329,6 +359,18 @@ def test_held_out_run_writes_every_output(bundle_run):
     np.testing.assert_allclose(annotation_polylines(trace_msg)[0][0], results.episodes[0].trace, atol=1e-4)
     per_episode = [m for t, _, m in messages if t == "/eval/episodes"]
     assert len(per_episode) == len(TASKS) and not any(m["success"] for m in per_episode)
+
+
+@pytest.mark.slow
+def test_reported_trace_error_is_the_metrics_trace_function(bundle_run):
+    results, out, _, _, _ = bundle_run
+    with open(os.path.join(out, "metrics.json")) as f:
+        reported = json.load(f)["episodes"]
+    assert len(reported) == len(results.episodes)
+    for e, doc in zip(results.episodes, reported):
+        want = metrics_lib.trace_errors(e.path, e.trace, num_resample=EvalConfig().trace_resample)
+        for name in ("trace_error", "path_to_trace", "trace_to_path"):
+            assert doc[name] == pytest.approx(float(getattr(want, name)), rel=1e-5), name
 
 
 @pytest.mark.slow

@@ -44,6 +44,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import h5py
 import numpy as np
 
+from sva_jax.io import atomic_file
 from sva_jax.data import traces
 from sva_jax.sim import camera as camera_lib
 
@@ -56,8 +57,11 @@ class DatasetError(ValueError):
 
 
 @dataclasses.dataclass
-class Episode:
-    """One demonstration in memory, as the writer takes it (None = key not written)."""
+class DemoArrays:
+    """One demonstration's arrays in memory, as the writer takes them (None = key not written).
+
+    Read back, a demonstration is a :class:`Demo`.
+    """
 
     images: np.ndarray  # (T, H, W, 3) uint8, row 0 = image top
     ee_pos: np.ndarray | None = None  # (T, 3) world
@@ -138,7 +142,7 @@ def synthetic_episode(
     image_hw: tuple[int, int] = (32, 32),
     seed: int = 0,
     camera: camera_lib.Camera | None = None,
-) -> Episode:
+) -> DemoArrays:
     """A small, fully populated episode for tests and benchmarks (no simulator needed).
 
     The end effector moves along a smooth curve that stays inside the image;
@@ -169,7 +173,7 @@ def synthetic_episode(
     actions[:, 6] = np.where(s < 0.5, -1.0, 1.0)
     rewards = np.zeros(length, np.float32)
     rewards[-1] = 1.0
-    return Episode(
+    return DemoArrays(
         images=images,
         ee_pos=ee_pos.astype(np.float32),
         actions=actions,
@@ -185,7 +189,7 @@ def synthetic_episode(
 # ----------------------------------------------------------------------------- writer
 
 
-def _write_demo(group: h5py.Group, file: str, name: str, episode: Episode, camera: camera_lib.Camera | None,
+def _write_demo(group: h5py.Group, file: str, name: str, episode: DemoArrays, camera: camera_lib.Camera | None,
                 actionless: bool, image_compression: str | None) -> tuple[int, tuple[int, int]]:
     """Write one demo group after checking every array; returns (T, (H, W))."""
     images = np.asarray(episode.images)
@@ -221,7 +225,7 @@ def _write_demo(group: h5py.Group, file: str, name: str, episode: Episode, camer
 
 def write_episodes(
     path: str | os.PathLike,
-    episodes: Iterable[Episode],
+    episodes: Iterable[DemoArrays],
     attrs: DatasetAttrs,
     masks: Mapping[str, Sequence[int | str]] | None = None,
     image_compression: str | None = None,
@@ -236,7 +240,7 @@ def write_episodes(
     ``image_compression``: h5py filter for images ("lzf", "gzip") or None.
     """
     path = os.fspath(path)
-    with traces.atomic_output(path) as tmp:
+    with atomic_file(path) as tmp:
         with h5py.File(tmp, "w") as f:
             data = f.create_group("data")
             total, image_hw, count = 0, None, 0
