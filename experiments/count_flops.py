@@ -25,16 +25,15 @@ class Args:
 
 def main(a: Args) -> dict:
     from sva_jax import config as config_lib
-    from sva_jax.models import vae as vae_lib
     from sva_jax.train import optim, programs, trainer
 
     rows = {}
     for cache in (False, True):
         cfg = config_lib.preset(a.preset, model=a.model, latent_cache=cache)
         sc, d, v = cfg.finetune, cfg.data, cfg.vae
-        program = programs.build(cfg, "finetune", programs.DataFiles((), ()), ("a task",), {"latent_scale": 1.0})
+        program = programs.build(cfg, "finetune", programs.DataFiles((), ()), ("a task",), latent_scale=1.0)
         key = jax.random.PRNGKey(0)
-        frozen = {"vae": vae_lib.init(key, v)} if cfg.uses_vae else {}
+        frozen = {s: programs.build(cfg, s, programs.DataFiles((), ()), ()).init(key) for s in cfg.family.frozen_stages}
         n, img, lat = sc.batch_size, (d.image_size, d.image_size, 3), (v.latent_size, v.latent_size, 2 * v.latent_channels)
         frame = lat if program.cached_latents else img
         fake = {"history": np.zeros((n, d.history) + frame, np.float32), "future": np.zeros((n, d.future) + frame, np.float32),

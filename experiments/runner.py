@@ -72,7 +72,7 @@ class ExperimentConfig:
 def variant_key(cfg: TrainConfig) -> str:
     """A run-folder name that is a function of what the variant trains."""
     d = cfg.data
-    parts = [cfg.model] + ([cfg.trace_mode] if cfg.model == "sva" else []) + [d.trace_span]
+    parts = [cfg.family.run_name(cfg), d.trace_span]
     if d.actionless_tasks:
         parts.append("actionless")
     if d.exclude_tasks:

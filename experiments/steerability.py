@@ -9,7 +9,7 @@ import dataclasses
 from experiments.runner import Experiment, Variant
 
 
-def _model(model: str, trace_mode: str = "channel"):
+def _model(model: str, trace_mode: str | None = None):
     def configure(base, unseen, extra_video):
         data = dataclasses.replace(base.data, actionless_tasks=unseen)
         return dataclasses.replace(base, model=model, trace_mode=trace_mode, data=data)
@@ -22,7 +22,7 @@ EXPERIMENT = Experiment(
     variants=(
         Variant("sva", "SVA: trace image channel-stacked with the frames (spatially aligned), actionless video "
                 "of the unseen tasks", _model("sva")),
-        Variant("uva", "UVA: the same video-action model without a trace (language only)", _model("uva", "none")),
+        Variant("uva", "UVA: the same video-action model without a trace (language only)", _model("uva")),
         Variant("dp", "Diffusion Policy: no trace, robot data only", _model("dp")),
         Variant("dp_tr", "DP-Tr: Diffusion Policy with the trace image as an extra input, robot data only",
                 _model("dp_tr")),

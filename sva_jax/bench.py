@@ -172,7 +172,6 @@ def _median_latency(fn, args, repeats: int) -> float:
 
 def bench_models(b: ModelBench) -> dict:
     from sva_jax import config as config_lib
-    from sva_jax.models import vae as vae_lib
     from sva_jax.train import optim, programs, trainer
     from sva_jax.train import policy as policy_lib
 
@@ -188,9 +187,8 @@ def bench_models(b: ModelBench) -> dict:
     cfg = dataclasses.replace(cfg, finetune=sc)
     d = cfg.data
     key = jax.random.PRNGKey(b.seed)
-    meta = {"latent_scale": 1.0}
-    program = programs.build(cfg, "finetune", programs.DataFiles((), ()), ("a task",), meta)
-    frozen = {"vae": vae_lib.init(key, cfg.vae)} if cfg.uses_vae else {}
+    program = programs.build(cfg, "finetune", programs.DataFiles((), ()), ("a task",), latent_scale=1.0)
+    frozen = {s: programs.build(cfg, s, programs.DataFiles((), ()), ()).init(key) for s in cfg.family.frozen_stages}
     n, hw = sc.batch_size, (d.image_size, d.image_size, 3)
     rng = np.random.default_rng(b.seed)
     fake = {
@@ -240,21 +238,19 @@ def bench_models(b: ModelBench) -> dict:
     _write_json(b.out, results)
 
     ema = state["ema"]
-    one = jax.tree.map(lambda x: x[:1], {**batch, **jax.tree.map(jnp.asarray, program.model_inputs(images))})
-    act, predict_video, _ = policy_lib._policy_fns(cfg, ema, frozen, meta)
-    history = one["history"] if "history" in one else one["obs"]
-    args = (history, one.get("trace"), one.get("lang"), key)
+    lang = program.text[images["language_id"][:1]]
+    args = (ema, frozen, jnp.asarray(images["history"][:1]), jnp.asarray(images["trace"][:1]), lang, key)
     t = time.perf_counter()
-    act_c = jax.jit(act).lower(*args).compile()
+    act_c = policy_lib.batch_predictor(program.setup, with_video=False).lower(*args).compile()
     act_compile = time.perf_counter() - t
     results["predict_actions"] = {"batch": 1, "ddpm_steps": b.inference_steps, "compile_s": act_compile,
                                   "latency_s": _median_latency(act_c, args, b.latency_repeats)}
     print(f"predict_actions batch 1, {b.inference_steps} DDPM steps: "
           f"{results['predict_actions']['latency_s'] * 1e3:.2f} ms", flush=True)
     _write_json(b.out, results)
-    if predict_video is not None:
+    if cfg.family.predict_video is not None:
         t = time.perf_counter()
-        vid_c = jax.jit(predict_video).lower(*args).compile()
+        vid_c = policy_lib.batch_predictor(program.setup, with_video=True).lower(*args).compile()
         vid_compile = time.perf_counter() - t
         results["predict_video_and_actions"] = {
             "batch": 1, "ddpm_steps": b.inference_steps, "maskgit_iters": cfg.model_config().num_video_iters,

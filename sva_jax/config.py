@@ -1,7 +1,9 @@
 """Training configuration: one frozen dataclass tree with named presets.
 
 ``python -m sva_jax.train --preset demo`` starts from :func:`preset` and every
-field below is a flag (``--optim.lr 3e-4``, ``--data.demos 20``, ...). Presets:
+field below is a flag (``--optim.lr 3e-4``, ``--data.demos 20``, ...) except
+the model config fields that the model's family fills in from ``data``,
+``vae``, ``text`` and ``bf16`` (:mod:`sva_jax.models.families`). Presets:
 
 * ``tiny``: seconds-per-stage shapes for tests (32x32 frames, 2+2 frame windows).
 * ``demo``: the built-in default; all three stages on a 2-core CPU in about 15 minutes.
@@ -19,8 +21,11 @@ import dataclasses
 import json
 import types
 import typing
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
+import tyro
+
+from sva_jax.models import families
 from sva_jax.models.diffusion import DiffusionConfig
 from sva_jax.models.diffusion_policy import DPConfig
 from sva_jax.models.heads import ActionHeadConfig, HeadConfig
@@ -29,10 +34,11 @@ from sva_jax.models.text import TextConfig
 from sva_jax.models.transformer import TransformerConfig
 from sva_jax.models.vae import VAEConfig
 
-CONFIG_FORMAT = "sva_jax.train_config/1"
-STAGES = ("vae", "pretrain", "finetune")
-MODELS = ("sva", "uva", "dp", "dp_tr")
-PRESETS = ("tiny", "demo", "gpu", "paper")
+CONFIG_FORMAT = "sva_jax.train_config/2"
+CONFIG_FORMATS = ("sva_jax.train_config/1", CONFIG_FORMAT)  # readable; older ones go through upgrade()
+STAGES = families.STAGES
+PresetName = Literal["tiny", "demo", "gpu", "paper"]
+PRESETS = typing.get_args(PresetName)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +58,8 @@ class DataConfig:
     future: int = 4  # h frames
     stride: int = 4  # control steps between frames
     chunk: int = 16  # actions per window
-    trace_span: Literal["variable", "fixed"] = "variable"  # the paper's variable-length traces, or the ablation
+    # the paper's variable-length traces, or the ablation (also --trace-span)
+    trace_span: Annotated[Literal["variable", "fixed"], tyro.conf.arg(aliases=("--trace-span",))] = "variable"
     num_workers: int = 4  # loader threads
     prefetch: int = 4  # batches prepared ahead
 
@@ -85,11 +92,11 @@ class OptimConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    preset: str = "demo"
-    run_dir: str | None = None  # None: runs/{preset}-{model}[-{trace_mode}][-fixed]
+    preset: PresetName = "demo"  # the preset whose values are the defaults of every other flag
+    run_dir: str | None = None  # None: runs/{preset}-{run_name}, e.g. runs/demo-sva-channel
     stage: Literal["all", "vae", "pretrain", "finetune"] = "all"  # "all" chains vae -> pretrain -> finetune
-    model: Literal["sva", "uva", "dp", "dp_tr"] = "sva"
-    trace_mode: Literal["channel", "sequence", "none"] = "channel"  # SVA's trace input (uva forces "none")
+    model: str = "sva"  # a model family of sva_jax.models.families (sva, uva, dp, dp_tr)
+    trace_mode: Literal["channel", "sequence", "none"] | None = None  # SVA's trace input (None: channel); sva only
     resume: bool = False  # continue the run in run_dir exactly where it stopped
     overwrite: bool = False  # delete run_dir first (required to reuse a folder without --resume)
     seed: int = 0
@@ -117,78 +124,48 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.preset must be one of {PRESETS}, got {self.preset!r}")
         if self.resume and self.overwrite:
             raise ValueError("--resume and --overwrite contradict each other: pick one")
-        if self.model == "uva" and self.trace_mode != "none":
-            object.__setattr__(self, "trace_mode", "none")
+        family = families.get(self.model)
+        if self.trace_mode is not None and self.trace_mode not in family.trace_modes:
+            takes = f"one of {family.trace_modes}" if family.trace_modes else "none (leave it unset)"
+            raise ValueError(f"TrainConfig.trace_mode: --model {self.model} takes {takes}, got {self.trace_mode!r}")
         for name in ("log_every", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.sample_every < 0:
+            raise ValueError(f"TrainConfig.sample_every must be >= 0, got {self.sample_every}")
 
     # -- derived, one place each
-    def resolved_run_dir(self) -> str:
-        if self.run_dir:
-            return self.run_dir
-        name = f"{self.preset}-{self.model}"
-        if self.model == "sva":
-            name += f"-{self.trace_mode}"
-        if self.data.trace_span == "fixed":
-            name += "-fixed"
-        return f"runs/{name}"
+    @property
+    def family(self) -> families.Family:
+        return families.get(self.model)
 
     @property
-    def uses_vae(self) -> bool:
-        return self.model in ("sva", "uva")
+    def run_name(self) -> str:
+        """The policy's name: the family's run name, with "-fixed" for fixed-span traces."""
+        return self.family.run_name(self) + ("-fixed" if self.data.trace_span == "fixed" else "")
+
+    def resolved_run_dir(self) -> str:
+        return self.run_dir or f"runs/{self.preset}-{self.run_name}"
 
     @property
     def stages(self) -> tuple[str, ...]:
         """Stages this run trains, in order (DP baselines train on images directly: finetune only)."""
-        wanted = STAGES if self.stage == "all" else (self.stage,)
-        if not self.uses_vae:
-            if self.stage in ("vae", "pretrain"):
-                raise ValueError(f"--model {self.model} has no {self.stage} stage (it trains on images, with actions)")
-            wanted = ("finetune",)
+        family = self.family
+        if self.stage != "all" and self.stage not in family.stages:
+            raise ValueError(f"--model {self.model} has no {self.stage} stage (its stages: {', '.join(family.stages)})")
+        wanted = family.stages if self.stage == "all" else (self.stage,)
         return tuple(s for s in wanted if self.stage_config(s).steps > 0)
 
     def stage_config(self, stage: str) -> StageConfig:
         return {"vae": self.vae_stage, "pretrain": self.pretrain, "finetune": self.finetune}[stage]
 
-    def model_config(self) -> SVAConfig | DPConfig:
-        """The policy model's config with the data-dependent fields filled in from ``data``."""
-        d = self.data
-        if self.uses_vae:
-            return dataclasses.replace(
-                self.sva,
-                trace_mode=self.trace_mode,
-                latent_size=self.vae.latent_size,
-                latent_channels=self.vae.latent_channels,
-                n_history=d.history,
-                n_future=d.future,
-                action_chunk=d.chunk,
-                action_dim=7,
-                text_dim=self.text.dim,
-                use_lang=True if self.model == "uva" else self.sva.use_lang,  # UVA is told the task in words
-                compute_dtype="bfloat16" if self.bf16 else "float32",
-            )
-        return dataclasses.replace(
-            self.dp,
-            cond_mode="trace" if self.model == "dp_tr" else "lang",
-            image_size=d.image_size,
-            horizon=d.chunk,
-            action_dim=7,
-            text_dim=self.text.dim,
-        )
+    def model_config(self) -> Any:
+        """The policy model's config with the data-dependent fields filled in (by the model's family)."""
+        return self.family.model_config(self)
 
     def check(self) -> None:
         """Cross-field consistency that the sub-configs cannot see on their own."""
-        if self.uses_vae and self.vae.image_size != self.data.image_size:
-            raise ValueError(
-                f"vae.image_size={self.vae.image_size} must equal data.image_size={self.data.image_size}"
-            )
-        if not self.uses_vae:
-            crop = min(self.dp.crop_size, self.data.image_size)
-            if crop != self.dp.crop_size:
-                raise ValueError(f"dp.crop_size={self.dp.crop_size} exceeds data.image_size={self.data.image_size}")
-            if self.dp.n_obs_steps > self.data.history:
-                raise ValueError(f"dp.n_obs_steps={self.dp.n_obs_steps} exceeds data.history={self.data.history}")
+        self.family.check(self)
         self.model_config()  # runs the model config's own validation
 
 
@@ -309,6 +286,27 @@ def _convert(value: Any, hint: Any, where: str) -> Any:
             return None
         return _convert(value, args[0], where) if len(args) == 1 else value
     return value
+
+
+def upgrade(data: dict, fmt: str) -> dict:
+    """A saved config (:func:`to_json` output) of format ``fmt`` in the current format.
+
+    Format 1 stored a trace mode for every model ("channel" by default, also for dp / dp_tr, which take
+    none); format 2 leaves it unset where the model takes no trace mode.
+    """
+    if fmt == "sva_jax.train_config/1" and isinstance(data, dict):
+        family = families.FAMILIES.get(data.get("model", "sva"))
+        if family is not None and data.get("trace_mode") not in family.trace_modes:
+            data = {**data, "trace_mode": None}
+    return data
+
+
+def canonical(cfg: TrainConfig) -> TrainConfig:
+    """``cfg`` with a trace mode equal to its family's default written as unset: the same run either way."""
+    modes = cfg.family.trace_modes
+    if modes and cfg.trace_mode == modes[0]:
+        return dataclasses.replace(cfg, trace_mode=None)
+    return cfg
 
 
 def diff(a: Any, b: Any, prefix: str = "") -> list[str]:

@@ -41,7 +41,8 @@ class StandIns:
             "episodes": n, "trace_error": 4.0 + successes,
             "success": {"overall": {"rate": successes / n, "ci_low": 0.0, "ci_high": 0.5, "successes": successes}},
             "open_loop": {"action_mse": 0.1, "psnr_db": 20.0, "ssim": 0.5,
-                          "fvd": {"metric": "FVD-VAE", "value": 1.5 if cfg.trace_mode == "channel" else 2.5}}},
+                          "fvd": {"metric": "FVD-VAE",
+                                  "value": 1.5 if cfg.family.run_name(cfg) == "sva-channel" else 2.5}}},
             "timing": {"run_s": 1.0}}
         with open(os.path.join(out, "metrics.json"), "w") as f:
             json.dump(doc, f)

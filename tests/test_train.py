@@ -11,14 +11,16 @@ import sys
 import textwrap
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from sva_jax import config as config_lib
 from sva_jax.data import hdf5
 from sva_jax.logging import read_mcap, read_scalars
+from sva_jax.models import families
 from sva_jax.suite import get_suite
-from sva_jax.train import checkpoint, programs, trainer
+from sva_jax.train import checkpoint, policy, programs, trainer
 from sva_jax.train.__main__ import main as train_main
 from sva_jax.train.__main__ import parse
 
@@ -43,7 +45,7 @@ def data_dir(tmp_path_factory) -> str:
 
 
 def tiny_config(data_dir: str, run_dir: str, **overrides) -> config_lib.TrainConfig:
-    cfg = config_lib.preset("tiny", run_dir=run_dir, log_every=1, checkpoint_every=3)
+    cfg = config_lib.preset("tiny", run_dir=run_dir, log_every=1, checkpoint_every=3, sample_every=4)
     stage = config_lib.StageConfig(steps=2, batch_size=4, lr=1e-3, warmup_steps=1)
     cfg = dataclasses.replace(
         cfg,
@@ -79,13 +81,19 @@ def test_all_stages_run_and_record(full_run):
     for stage in ("vae", "pretrain", "finetune"):
         done = checkpoint.stage_done(run_dir, stage)
         assert done is not None and done["step"] == cfg.stage_config(stage).steps
-    assert results["vae"]["meta"]["latent_scale"] > 0
+    assert results["vae"]["latent_scale"] > 0
     assert np.isfinite(results["finetune"]["metrics"]["valid_action_mse"])
     assert os.path.exists(os.path.join(run_dir, "action_stats.json"))
     step, state, ema, extra = _final(run_dir)
     assert step == 6 and int(state["step"]) == 6
-    assert extra["loader"]["position"] > 0 and extra["meta"]["latent_scale"] == results["vae"]["meta"]["latent_scale"]
+    assert extra["loader"]["position"] > 0
     assert config_lib.from_json(extra["config"]) == cfg  # a checkpoint alone says what made it
+    with open(policy.policy_json_path(run_dir)) as f:  # what loading the policy reads besides the weights
+        doc = json.load(f)
+    assert doc["latent_scale"] == results["vae"]["latent_scale"]
+    assert doc["window"]["history"] == cfg.data.history and doc["window"]["image_hw"] == [16, 16]
+    assert doc["action_stats"] == checkpoint.read_json(os.path.join(run_dir, "action_stats.json"))
+    assert [os.path.basename(p) for p in doc["data"]["video"]] == [f"{ACTIONLESS_TASK}_demo.hdf5"]
     # EMA differs from the raw weights once training moved them.
     diffs = jax.tree.leaves(jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
                                          state["params"], ema))
@@ -99,8 +107,10 @@ def test_mcap_log_has_losses_and_samples(full_run):
     assert list(scalars["step"]) == [1, 2, 3, 4, 5, 6]
     assert np.isfinite(scalars["loss"]).all() and (scalars["samples_per_s"] > 0).all()
     assert {"video_loss", "action_loss", "grad_norm", "lr", "tokens_per_s"} <= set(scalars)
-    topics = {topic for topic, _, _ in read_mcap(path)}
-    assert {"samples/vae", "samples/finetune", "stage/finetune"} <= topics
+    topics = [topic for topic, _, _ in read_mcap(path)]
+    assert {"samples/vae", "samples/finetune", "stage/finetune"} <= set(topics)
+    assert topics.count("samples/finetune") == 2  # step 4 (sample_every) and the end of the stage
+    assert topics.count("samples/vae") == 1  # 2 steps: only the end
 
 
 def test_resume_equals_uninterrupted(full_run, tmp_path):
@@ -132,8 +142,8 @@ def test_run_folder_rules(full_run):
     changed = dataclasses.replace(cfg, resume=True, finetune=dataclasses.replace(cfg.finetune, lr=5e-4))
     with pytest.raises(checkpoint.RunFolderError, match="finetune.lr"):
         checkpoint.prepare_run_dir(changed)
-    # Same config with --resume: every stage is done, nothing retrains.
-    again = trainer.train(dataclasses.replace(cfg, resume=True), progress=False)
+    # Same config with --resume (the default trace mode spelled out is the same run): nothing retrains.
+    again = trainer.train(dataclasses.replace(cfg, resume=True, trace_mode="channel"), progress=False)
     assert again["finetune"]["step"] == 6
     with pytest.raises(checkpoint.RunFolderError, match="no run to resume"):
         checkpoint.prepare_run_dir(dataclasses.replace(cfg, run_dir=cfg.run_dir + "-absent", resume=True))
@@ -147,14 +157,46 @@ def test_cli_refuses_occupied_folder_with_exit_2(full_run, capsys):
 
 
 def test_cli_parses_presets_and_aliases():
-    cfg = parse(["--preset", "gpu", "--model", "uva", "--trace-span", "fixed", "--optim.grad-clip", "0.5"])
-    assert cfg.preset == "gpu" and cfg.bf16 and cfg.trace_mode == "none"
+    cfg = parse(["--trace-span", "fixed", "--model", "uva", "--preset", "gpu", "--optim.grad-clip", "0.5"])
+    assert cfg.preset == "gpu" and cfg.bf16 and cfg.data.image_size == 128
     assert cfg.data.trace_span == "fixed" and cfg.optim.grad_clip == 0.5
     assert cfg.resolved_run_dir() == "runs/gpu-uva-fixed"
-    assert cfg.model_config().use_lang and cfg.model_config().compute_dtype == "bfloat16"
-    assert parse([]).preset == "demo"
+    mcfg = cfg.model_config()
+    assert mcfg.trace_mode == "none" and mcfg.use_lang and mcfg.compute_dtype == "bfloat16"
+    assert parse([]).preset == "demo" and parse(["--preset=tiny"]).data.image_size == 16
+    sva = parse(["--preset", "tiny", "--trace-mode", "sequence", "--data.history", "3", "--data.future", "3"])
+    assert sva.resolved_run_dir() == "runs/tiny-sva-sequence"
+    assert (sva.model_config().trace_mode, sva.model_config().n_history) == ("sequence", 3)
+    assert parse(["--model", "dp_tr", "--data.chunk", "8"]).model_config().horizon == 8
     for name in config_lib.PRESETS:
         config_lib.preset(name).check()
+
+
+@pytest.mark.parametrize("argv", [
+    ["--sva.n-history", "3"], ["--sva.trace-mode", "none"], ["--sva.compute-dtype", "bfloat16"],
+    ["--dp.cond-mode", "trace"], ["--dp.horizon", "8"],  # filled in from data / model / bf16: not flags
+    ["--model", "uva", "--trace-mode", "channel"], ["--model", "dp", "--trace-mode", "sequence"],
+    ["--model", "gpt"], ["--preset", "huge"],
+])
+def test_cli_refuses_derived_and_conflicting_flags(argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        parse(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    if "--trace-mode" in argv:
+        assert "TrainConfig.trace_mode" in err
+
+
+def test_format_1_configs_upgrade():
+    """Run folders written before trace_mode was left unset by default still load (and resume)."""
+    for model, saved, loaded in (("sva", "channel", "channel"), ("sva", "sequence", "sequence"),
+                                 ("uva", "none", "none"), ("dp", "channel", None)):
+        data = {**config_lib.to_json(config_lib.preset("tiny", model=model)), "trace_mode": saved}
+        cfg = config_lib.from_json(config_lib.upgrade(data, "sva_jax.train_config/1"))
+        assert cfg.trace_mode == loaded
+        default = config_lib.preset("tiny", model=model)  # what the same flags make now
+        assert config_lib.diff(config_lib.canonical(cfg), config_lib.canonical(default)) == (
+            ["trace_mode"] if saved == "sequence" else [])
 
 
 def test_config_json_round_trip():
@@ -226,8 +268,8 @@ def test_nan_loss_stops_with_last_good_checkpoint(data_dir, tmp_path, monkeypatc
 
 def test_bundle_acts_in_environment_units(full_run):
     cfg, _ = full_run
-    bundle = checkpoint.load_bundle(cfg.run_dir)
-    assert bundle.model == "sva" and bundle.uses_trace and bundle.step == 6
+    bundle = policy.load_bundle(cfg.run_dir)
+    assert bundle.model == "sva" and bundle.name == "sva-channel" and bundle.uses_trace and bundle.step == 6
     h, w = bundle.image_hw
     b, hist = 2, bundle.window.history
     rng = np.random.default_rng(0)
@@ -241,7 +283,7 @@ def test_bundle_acts_in_environment_units(full_run):
     future, _ = jax.jit(bundle.predict_video)(history, np.ones((b, hist), bool), trace, lang, jax.random.PRNGKey(1))
     assert future.shape == (b, bundle.window.future, h, w, 3)
     with pytest.raises(checkpoint.RunFolderError, match="does not exist"):
-        checkpoint.load_bundle(cfg.run_dir + "-missing")
+        policy.load_bundle(cfg.run_dir + "-missing")
 
 
 def test_trained_sva_runs_through_the_eval_harness(full_run, tmp_path):
@@ -265,6 +307,47 @@ def test_trained_sva_runs_through_the_eval_harness(full_run, tmp_path):
     assert all(np.isfinite(e["trace_error"]) for e in saved["episodes"])
 
 
+def _mean_action_family() -> families.Family:
+    """The least a model family provides: parameters, inputs, loss and act (here: one learned action chunk)."""
+
+    def loss(s, params, frozen, batch, key):
+        err = jnp.mean(jnp.square(batch["actions"] - params["chunk"]))
+        return err, {"loss": err}
+
+    def act(s, params, frozen, history, trace, lang, key):
+        return jnp.broadcast_to(params["chunk"], (history.shape[0],) + params["chunk"].shape)
+
+    return families.Family(
+        name="mean_action", model_config=lambda cfg: cfg.data.chunk, run_name=lambda cfg: "mean_action",
+        uses_trace=lambda s: False, init=lambda s, key: {"chunk": jnp.full((s.model, 7), 0.5, jnp.float32)},
+        inputs=lambda s, batch, text: {"actions": batch["actions"]}, loss=loss, act=act)
+
+
+def test_a_registered_family_trains_through_the_cli_and_loads(data_dir, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(families, "FAMILIES", dict(families.FAMILIES))
+    families.register(_mean_action_family())
+    cfg = parse(["--preset", "tiny", "--model", "mean_action"])
+    assert cfg.stages == ("finetune",) and cfg.resolved_run_dir() == "runs/tiny-mean_action"
+    run_dir = str(tmp_path / "mean")
+    code = train_main(["--preset", "tiny", "--model", "mean_action", "--run-dir", run_dir,
+                       "--data.data-dir", data_dir, "--finetune.steps", "1", "--finetune.warmup-steps", "0"])
+    assert code == 0, capsys.readouterr().err
+    summary = json.loads(capsys.readouterr().out)
+    assert list(summary["stages"]) == ["finetune"] and np.isfinite(summary["stages"]["finetune"]["valid_action_mse"])
+    with open(policy.policy_json_path(run_dir)) as f:
+        assert json.load(f)["latent_scale"] is None
+    bundle = policy.load_bundle(run_dir)
+    assert (bundle.name, bundle.model, bundle.step, bundle.uses_trace) == ("mean_action", "mean_action", 1, False)
+    assert bundle.predict_video is None and bundle.encode_frames is None and bundle.data_dir == data_dir
+    h, w = bundle.image_hw
+    history = np.zeros((2, bundle.window.history, h, w, 3), np.float32)
+    actions = np.asarray(bundle.act(history, np.ones((2, bundle.window.history), bool), history[:, 0],
+                                    bundle.embed_language(["a", "b"]), jax.random.PRNGKey(0)))
+    assert actions.shape == (2, cfg.data.chunk, 7)
+    moved = bundle.action_stats.normalize(actions) - 0.5  # one step of training moved the chunk off its init
+    assert np.abs(moved).max() > 0 and np.abs(moved).max() < 0.1
+
+
 DATA_PARALLEL_SCRIPT = textwrap.dedent(
     """
     import dataclasses, json, sys
@@ -282,9 +365,8 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent(
         cfg = tiny_config({data!r}, "unused", model=model, latent_cache=False)
         files = programs.data_files(cfg)
         stats, languages = trainer.dataset_facts(cfg, files, {tmp!r})
-        meta = {{"latent_scale": 1.0}}
-        program = programs.build(cfg, "finetune", files, languages, meta)
-        frozen = {{"vae": vae.init(jax.random.PRNGKey(1), cfg.vae)}} if cfg.uses_vae else {{}}
+        program = programs.build(cfg, "finetune", files, languages, latent_scale=1.0)
+        frozen = {{"vae": vae.init(jax.random.PRNGKey(1), cfg.vae)}}
         with Loader(program.sources, programs.window_spec(cfg), batch_size=4, seed=0, action_stats=stats,
                     prefetch=0) as loader:
             batch = program.model_inputs(loader.batch_at({{"epoch": 0, "position": 0}}))

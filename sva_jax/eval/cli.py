@@ -32,19 +32,8 @@ from sva_jax.eval.harness import EvalResults, evaluate, scene_env
 from sva_jax.eval.policy import as_eval_policy, expert_policy
 from sva_jax.sim import camera as camera_lib
 from sva_jax.suite import get_suite, scenes
-
-
-def _checkpoint_api(name: str):
-    """``sva_jax.train.checkpoint.<name>``, imported only when a trained run is evaluated."""
-    try:
-        from sva_jax.train import checkpoint
-    except ModuleNotFoundError as err:
-        if err.name not in ("sva_jax.train.checkpoint", "sva_jax.train"):
-            raise
-        raise EvalInputError(
-            f"loading a trained run needs sva_jax.train.checkpoint.{name}, which this installation lacks"
-        ) from None
-    return getattr(checkpoint, name)
+from sva_jax.train import checkpoint
+from sva_jax.train import policy as policy_lib
 
 
 def resolve_run_dir(cfg: EvalConfig) -> str:
@@ -57,9 +46,8 @@ def resolve_run_dir(cfg: EvalConfig) -> str:
             f"{cfg.runs_root}: no runs folder (--runs-root); train first (python -m sva_jax.train), "
             "pass --run-dir, or evaluate the expert with --policy expert --suite tiny"
         )
-    latest_run_dir = _checkpoint_api("latest_run_dir")
     try:
-        return latest_run_dir(cfg.runs_root)
+        return checkpoint.latest_run_dir(cfg.runs_root)
     except FileNotFoundError as err:
         raise EvalInputError(str(err)) from None
 
@@ -70,7 +58,7 @@ def load_policy(cfg: EvalConfig):
         return expert_policy((cfg.image_size, cfg.image_size), cfg.execute_steps), None
     run_dir = resolve_run_dir(cfg)
     try:
-        bundle = _checkpoint_api("load_bundle")(run_dir)
+        bundle = policy_lib.load_bundle(run_dir)
     except (EvalInputError, FileNotFoundError, ValueError, KeyError, OSError) as err:
         raise EvalInputError(f"{run_dir}: cannot load the trained policy ({err})") from None
     return as_eval_policy(bundle), run_dir

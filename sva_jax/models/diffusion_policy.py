@@ -41,7 +41,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from sva_jax.models import diffusion
+from sva_jax.models import Derived, diffusion
 from sva_jax.models.init import init_unoptimized
 from sva_jax.models.diffusion import DiffusionConfig
 from sva_jax.models.heads import timestep_embedding
@@ -56,14 +56,16 @@ COND_MODES = ("lang", "trace", "none")
 class DPConfig:
     """DP / DP-Tr. Defaults: the ``gpu`` preset (128x128 frames)."""
 
-    cond_mode: str = "lang"  # "lang" (DP), "trace" (DP-Tr) or "none" (observations only)
+    # Fields marked Derived are filled in by the training config's model family (sva_jax.models.families)
+    # from --model and --data.*, so they are not command-line flags.
+    cond_mode: Derived[str] = "lang"  # "lang" (DP), "trace" (DP-Tr) or "none" (observations only)
     trace_fusion: str = "channels"  # DP-Tr: "channels" (stacked on each frame) or "encoder" (second ResNet)
-    image_size: int = 128  # input frames image_size x image_size
+    image_size: Derived[int] = 128  # input frames image_size x image_size
     crop_size: int = 116  # random crop in training, centre crop at eval (DP: 84 -> 76)
     n_obs_steps: int = 2  # observation frames in the condition
-    horizon: int = 16  # actions predicted per step (must divide by 2 ** (len(down_dims) - 1))
-    action_dim: int = 7
-    text_dim: int = 512  # size of batch["lang"]
+    horizon: Derived[int] = 16  # actions predicted per step (must divide by 2 ** (len(down_dims) - 1))
+    action_dim: Derived[int] = 7
+    text_dim: Derived[int] = 512  # size of batch["lang"]
     resnet_widths: tuple[int, ...] = (64, 128, 256, 512)  # ResNet-18 stage widths
     resnet_blocks: tuple[int, ...] = (2, 2, 2, 2)  # basic blocks per stage (ResNet-18)
     norm_group_size: int = 16  # GroupNorm groups = channels // norm_group_size

@@ -69,7 +69,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sva_jax.models import diffusion
+from sva_jax.models import Derived, diffusion
 from sva_jax.models.init import init_unoptimized
 from sva_jax.models import vae as vae_lib
 from sva_jax.models.diffusion import DiffusionConfig
@@ -88,15 +88,17 @@ MODE_VIDEO, MODE_DYNAMICS, MODE_POLICY, MODE_INVERSE, MODE_FULL = range(len(MODE
 class SVAConfig:
     """SVA / UVA model. Defaults: the ``gpu`` preset (128x128 frames, VAE /16 -> 8x8 latents)."""
 
-    trace_mode: str = "channel"  # "channel" (SVA), "sequence" (no spatial alignment), "none" (UVA)
-    latent_size: int = 8  # n: latent grid n x n per frame (image 128 / VAE downsampling 16)
-    latent_channels: int = 16  # C: VAE latent channels
-    n_history: int = 4  # h': past frames (must equal n_future)
-    n_future: int = 4  # h: predicted frames
-    action_chunk: int = 16  # actions predicted per step
-    action_dim: int = 7  # 3 delta position + 3 delta axis-angle + gripper, normalized
-    use_lang: bool = False  # language prefix tokens (UVA baseline: True)
-    text_dim: int = 512  # size of the text vectors in batch["lang"]
+    # Fields marked Derived are filled in by the training config's model family (sva_jax.models.families)
+    # from --trace-mode, --data.*, --vae.*, --text.dim and --bf16, so they are not command-line flags.
+    trace_mode: Derived[str] = "channel"  # "channel" (SVA), "sequence" (no spatial alignment), "none" (UVA)
+    latent_size: Derived[int] = 8  # n: latent grid n x n per frame (image 128 / VAE downsampling 16)
+    latent_channels: Derived[int] = 16  # C: VAE latent channels
+    n_history: Derived[int] = 4  # h': past frames (must equal n_future)
+    n_future: Derived[int] = 4  # h: predicted frames
+    action_chunk: Derived[int] = 16  # actions predicted per step
+    action_dim: Derived[int] = 7  # 3 delta position + 3 delta axis-angle + gripper, normalized
+    use_lang: bool = False  # language prefix tokens (--model uva always has them)
+    text_dim: Derived[int] = 512  # size of the text vectors in batch["lang"]
     n_lang_tokens: int = 64  # prefix tokens the text vector is repeated into (UVA: 64)
     lang_drop_prob: float = 0.1  # training: replace the text by a learned null vector (for guidance)
     cfg_scale: float = 1.0  # classifier-free guidance on language at inference; 1 = off
@@ -115,7 +117,7 @@ class SVAConfig:
     num_video_iters: int = 8  # MaskGIT iterations of predict_video_and_actions (<= n*n)
     video_temperature: float = 0.95  # scales the per-step noise of video sampling
     action_temperature: float = 1.0
-    compute_dtype: str = "float32"  # "bfloat16": mixed precision (float32 parameters, bf16 matmuls)
+    compute_dtype: Derived[str] = "float32"  # "bfloat16": mixed precision (float32 parameters, bf16 matmuls)
 
     def __post_init__(self):
         if self.compute_dtype not in ("float32", "bfloat16"):

@@ -42,7 +42,7 @@ from sva_jax.suite import get_suite, scenes
 class SteerConfig:
     """``python -m sva_jax.steer [--run-dir RUN] [--port 8765] [--host 127.0.0.1] [--suite tiny]``."""
 
-    run_dir: str | None = None  # trained run to steer (sva_jax.train.checkpoint.load_bundle); default: the scripted expert
+    run_dir: str | None = None  # trained run to steer (sva_jax.train.policy.load_bundle); default: the scripted expert
     port: int = 8765  # 0: any free port
     host: str = "127.0.0.1"  # only this machine; pass 0.0.0.0 to serve the network
     suite: str | None = None  # default: the run's suite, or tiny for the expert
@@ -90,10 +90,10 @@ def load_policy(cfg: SteerConfig) -> EvalPolicy:
     """The scripted expert, or the trained policy of ``cfg.run_dir``."""
     if cfg.run_dir is None:
         return expert_policy((cfg.image_size, cfg.image_size), cfg.execute_steps)
-    from sva_jax.train import checkpoint
+    from sva_jax.train import policy as policy_lib
 
     try:
-        bundle = checkpoint.load_bundle(cfg.run_dir)
+        bundle = policy_lib.load_bundle(cfg.run_dir)
     except (FileNotFoundError, ValueError, KeyError, OSError) as err:
         raise EvalInputError(f"{cfg.run_dir}: cannot load the trained policy ({err}) (--run-dir)") from None
     return as_eval_policy(bundle)

@@ -7,6 +7,7 @@ preset; every field of :class:`sva_jax.config.TrainConfig` is a flag
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from typing import Sequence
@@ -16,28 +17,16 @@ import tyro
 from sva_jax import config as config_lib
 
 
-def _pop_option(argv: list[str], name: str) -> str | None:
-    """Remove ``name VALUE`` / ``name=VALUE`` from argv, returning VALUE."""
-    for i, arg in enumerate(argv):
-        if arg == name and i + 1 < len(argv):
-            value = argv[i + 1]
-            del argv[i : i + 2]
-            return value
-        if arg.startswith(name + "="):
-            del argv[i]
-            return arg.split("=", 1)[1]
-    return None
+@dataclasses.dataclass(frozen=True)
+class _Preset:
+    preset: config_lib.PresetName = "demo"
 
 
 def parse(argv: Sequence[str]) -> config_lib.TrainConfig:
-    argv = list(argv)
-    name = _pop_option(argv, "--preset") or "demo"
-    if name not in config_lib.PRESETS:
-        raise SystemExit(f"error: --preset must be one of {config_lib.PRESETS}, got {name!r}")
-    span = _pop_option(argv, "--trace-span")
-    if span is not None:  # a top-level alias of --data.trace-span, the paper's ablation switch
-        argv += ["--data.trace-span", span]
-    return tyro.cli(config_lib.TrainConfig, default=config_lib.preset(name), args=argv,
+    """``--preset`` picks the defaults, then every other flag applies on top of that preset."""
+    chosen, rest = tyro.cli(_Preset, args=list(argv), return_unknown_args=True, add_help=False,
+                            prog="python -m sva_jax.train")
+    return tyro.cli(config_lib.TrainConfig, default=config_lib.preset(chosen.preset), args=rest,
                     prog="python -m sva_jax.train", description=__doc__)
 
 

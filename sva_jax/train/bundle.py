@@ -1,9 +1,10 @@
 """What evaluation needs from a training run: a policy as pure functions, plus its data contract.
 
-``load_bundle(run_dir)`` (in :mod:`sva_jax.train.checkpoint`) restores the EMA
-weights of the last checkpoint and wraps the model in a :class:`PolicyBundle`;
-the eval harness only ever sees this object, so SVA (every trace mode), UVA, DP
-and DP-Tr plug into it the same way.
+``load_bundle(run_dir)`` (in :mod:`sva_jax.train.policy`) restores the EMA
+weights of the last finetune checkpoint and wraps the model's family
+functions in a :class:`PolicyBundle`; the eval harness only ever sees this
+object, so SVA (every trace mode), UVA, DP, DP-Tr and any registered family
+plug into it the same way.
 """
 
 from __future__ import annotations

@@ -7,10 +7,11 @@ Layout of a run folder::
     RUN/action_stats.json           action normalization (windows.ActionStats)
     RUN/train.mcap                  losses, throughput, sample images (one file per invocation: train-N.mcap)
     RUN/{stage}/checkpoints/{step}/ Orbax: state (params, optimizer, step), ema, extra (JSON)
-    RUN/{stage}/done.json           written once the stage's last checkpoint is on disk
+    RUN/{stage}/done.json           written once the stage's last checkpoint is on disk (vae: the latent scale)
+    RUN/finetune/policy.json        what loading the policy reads besides weights (sva_jax.train.policy)
 
-``extra`` holds the loader state, the action statistics, the latent scale and
-the config, so a checkpoint alone says how to continue it.
+``extra`` holds the loader state, the action statistics and the config, so a
+checkpoint alone says how to continue it.
 """
 
 from __future__ import annotations
@@ -60,10 +61,10 @@ def load_config(run_dir: str) -> TrainConfig:
     if not os.path.exists(path):
         raise RunFolderError(f"{run_dir}: no config.json, so this is not a training run folder")
     data = read_json(path)
-    if data.get("format") != config_lib.CONFIG_FORMAT:
+    if data.get("format") not in config_lib.CONFIG_FORMATS:
         raise RunFolderError(f"{path}: field 'format' is {data.get('format')!r}, expected {config_lib.CONFIG_FORMAT!r}")
     try:
-        return config_lib.from_json(data["config"], source=path)
+        return config_lib.from_json(config_lib.upgrade(data["config"], data["format"]), source=path)
     except (KeyError, TypeError, ValueError) as e:
         raise RunFolderError(f"{path}: {e}") from e
 
@@ -83,7 +84,8 @@ def prepare_run_dir(cfg: TrainConfig) -> str:
         )
     elif occupied:
         saved = load_config(run_dir)
-        changed = [f for f in config_lib.diff(saved, cfg) if f.split(".")[0] not in RESUME_FREE_FIELDS]
+        same = config_lib.diff(config_lib.canonical(saved), config_lib.canonical(cfg))
+        changed = [f for f in same if f.split(".")[0] not in RESUME_FREE_FIELDS]
         if changed:
             raise RunFolderError(
                 f"{run_dir}/config.json was written by a different config (fields {', '.join(changed)}); "
@@ -177,25 +179,11 @@ def final_ema(run_dir: str, stage: str) -> tuple[Any, dict, int]:
         ckpt.close()
 
 
-# ------------------------------------------------------------------------ eval
-def load_bundle(run_dir: str):
-    """The run's policy (EMA weights of its last finetune checkpoint) as a :class:`PolicyBundle`."""
-    from sva_jax.train import policy  # the model-facing half lives next to the programs
-
-    if not os.path.isdir(run_dir):
-        raise RunFolderError(f"run folder {run_dir!r} does not exist")
-    cfg = load_config(run_dir)
-    ckpt_dir = os.path.join(run_dir, "finetune", "checkpoints")
-    if not os.path.isdir(ckpt_dir) or not any(s.isdigit() for s in os.listdir(ckpt_dir)):
-        raise RunFolderError(f"{run_dir}: no finetune checkpoint yet (train with actions first)")
-    return policy.bundle_from_run(run_dir, cfg)
-
-
 def as_numpy(tree: Any) -> Any:
     return jax.tree.map(np.asarray, tree)
 
 
 __all__ = [
     "RunFolderError", "StageCheckpoints", "prepare_run_dir", "load_config", "latest_run_dir", "stage_done",
-    "mark_stage_done", "final_ema", "load_bundle",
+    "mark_stage_done", "final_ema",
 ]

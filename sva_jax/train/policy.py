@@ -1,117 +1,147 @@
-"""Trained models as policies: batched prediction for end-of-stage metrics and the eval bundle.
+"""Trained models as policies: batched prediction for end-of-stage metrics, and loading a run's policy.
 
-Both paths go through :func:`predict_batch`'s pieces, so what training
-reports on held-out windows and what evaluation executes are the same code.
+Loading reads the run's ``finetune/policy.json`` (written by the trainer when
+the finetune stage starts) and the EMA weights of the model's last finetune
+checkpoint and of its family's frozen stages, nothing else::
+
+    RUN/finetune/policy.json   format, the TrainConfig, latent scale, action statistics, window spec,
+                               data files (absolute) and instructions
+
+The act / predict functions come from the model's family record
+(:mod:`sva_jax.models.families`), so what training reports on held-out
+windows and what evaluation executes are the same code.
 """
 
 from __future__ import annotations
 
+import functools
 import os
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import numpy as np
 
+from sva_jax import config as config_lib
 from sva_jax.config import TrainConfig
 from sva_jax.data import windows
-from sva_jax.models import sva as sva_lib
-from sva_jax.models import vae as vae_lib
-from sva_jax.models.diffusion_policy import DiffusionPolicy
+from sva_jax.models import families
 from sva_jax.models.text import TextEncoder
 from sva_jax.train import checkpoint as ckpt_lib
-from sva_jax.train import programs
 from sva_jax.train.bundle import PolicyBundle
 
 Array = Any
 
+POLICY_FORMAT = "sva_jax.policy/1"
 
-def _policy_fns(cfg: TrainConfig, params: Any, frozen: Any, meta: dict):
-    """(act_normalized, predict_video or None, encode_frames or None) closed over the weights.
 
-    act_normalized(history, trace, lang, key) -> (B, chunk, 7) in [-1, 1].
+def policy_json_path(run_dir: str) -> str:
+    return os.path.join(run_dir, "finetune", "policy.json")
+
+
+def batch_predictor(setup: families.Setup, with_video: bool) -> Callable:
+    """jit-compiled ``(params, frozen, history, trace, lang, key) -> (normalized actions, future or None)``.
+
+    ``future`` (decoded frames in [-1, 1]) only with ``with_video`` for a family with a video head.
     """
-    mcfg = cfg.model_config()
-    if cfg.uses_vae:
-        model = sva_lib.SVA(mcfg)
-        vae_params, scale = frozen["vae"], float(meta["latent_scale"])
-        uses_trace, uses_lang = mcfg.trace_mode != "none", mcfg.use_lang
-
-        def latents(history, trace):
-            batch = {"history": history, **({"trace": trace} if uses_trace else {})}
-            lat = sva_lib.encode_window_images(vae_params, cfg.vae, scale, batch)
-            return lat["history"], lat.get("trace")
-
-        def act(history, trace, lang, key):
-            h, tr = latents(history, trace)
-            return model.predict_actions(params, h, tr, lang if uses_lang else None, key)
-
-        def predict_video(history, trace, lang, key):
-            h, tr = latents(history, trace)
-            future, actions = model.predict_video_and_actions(params, h, tr, lang if uses_lang else None, key)
-            return vae_lib.decode_latents(vae_params, future, cfg.vae, scale), actions
-
-        def encode_frames(frames):
-            return vae_lib.encode_latents(vae_params, frames, cfg.vae, scale)
-
-        return act, predict_video, encode_frames
-
-    model = DiffusionPolicy(mcfg)
-    n_obs = mcfg.n_obs_steps
-
-    def dp_act(history, trace, lang, key):
-        return model.predict_actions(params, history[:, -n_obs:], trace if mcfg.cond_mode == "trace" else None,
-                                     lang if mcfg.cond_mode == "lang" else None, key)
-
-    return dp_act, None, None
+    family = families.get(setup.cfg.model)
+    if with_video and family.predict_video is not None:
+        def predict(params, frozen, history, trace, lang, key):
+            future, actions = family.predict_video(setup, params, frozen, history, trace, lang, key)
+            return actions, future
+    else:
+        def predict(params, frozen, history, trace, lang, key):
+            return family.act(setup, params, frozen, history, trace, lang, key), None
+    return jax.jit(predict)
 
 
-def predict_batch(cfg: TrainConfig, params: Any, frozen: Any, meta: dict, inputs: dict, key: Array,
-                  with_video: bool) -> tuple[np.ndarray, np.ndarray | None]:
-    """Normalized actions (and decoded future frames) for a batch of model inputs (programs.Program.model_inputs)."""
-    act, predict_video, _ = _policy_fns(cfg, params, frozen, meta)
-    history = inputs["history"] if "history" in inputs else inputs["obs"]
-    trace, lang = inputs.get("trace"), inputs.get("lang")
-    if with_video and predict_video is not None:
-        future, actions = jax.jit(predict_video)(history, trace, lang, key)
-        return np.asarray(actions), np.asarray(future)
-    return np.asarray(jax.jit(act)(history, trace, lang, key)), None
+# --------------------------------------------------------------- policy.json
+def write_policy_json(run_dir: str, cfg: TrainConfig, latent_scale: float | None, stats: windows.ActionStats,
+                      window: windows.WindowSpec, robot: tuple[str, ...], video: tuple[str, ...],
+                      languages: tuple[str, ...]) -> None:
+    """What loading the run's policy needs besides the weights (process 0 writes it)."""
+    if jax.process_index() != 0:
+        return
+    os.makedirs(os.path.dirname(policy_json_path(run_dir)), exist_ok=True)
+    ckpt_lib.write_json(policy_json_path(run_dir), {
+        "format": POLICY_FORMAT, "config": config_lib.to_json(cfg), "latent_scale": latent_scale,
+        "action_stats": stats.to_json(), "window": config_lib.to_json(window),
+        "data": {"robot": [os.path.abspath(p) for p in robot], "video": [os.path.abspath(p) for p in video],
+                 "languages": list(languages)},
+    })
 
 
-def bundle_from_run(run_dir: str, cfg: TrainConfig) -> PolicyBundle:
-    """Restore the run's final finetune EMA weights (and frozen VAE) into a :class:`PolicyBundle`."""
-    params, extra, step = ckpt_lib.final_ema(run_dir, "finetune")
-    meta = dict(extra.get("meta", {}))
-    frozen = {}
-    if cfg.uses_vae:
-        frozen["vae"], _, _ = ckpt_lib.final_ema(run_dir, "vae")
+def _read_policy_json(run_dir: str) -> tuple[TrainConfig, float | None, windows.ActionStats, windows.WindowSpec,
+                                              list[str]]:
+    """(config, latent scale, action stats, window spec, robot files) from policy.json."""
+    path = policy_json_path(run_dir)
+    if not os.path.exists(path):
+        return _legacy_policy(run_dir)
+    doc = ckpt_lib.read_json(path)
+    if not isinstance(doc, dict) or doc.get("format") != POLICY_FORMAT:
+        got = doc.get("format") if isinstance(doc, dict) else None
+        raise ckpt_lib.RunFolderError(f"{path}: field 'format' is {got!r}, expected {POLICY_FORMAT!r}")
+    field = "config"
+    try:
+        cfg = config_lib.from_json(doc["config"], source=f"{path}: config")
+        field = "action_stats"
+        stats = windows.ActionStats.from_json(doc["action_stats"], source=f"{path}: action_stats")
+        field = "window"
+        window = config_lib.from_json(doc["window"], windows.WindowSpec, source=f"{path}: window")
+        field = "latent_scale"
+        scale = None if doc["latent_scale"] is None else float(doc["latent_scale"])
+        field = "data.robot"
+        robot = list(doc["data"]["robot"])
+    except KeyError as err:
+        raise ckpt_lib.RunFolderError(f"{path}: field {field!r} is missing ({err})") from None
+    except (TypeError, ValueError) as err:
+        raise ckpt_lib.RunFolderError(f"{path}: field {field!r}: {err}") from None
+    return cfg, scale, stats, window, robot
+
+
+def _legacy_policy(run_dir: str):
+    """Runs trained before policy.json existed: config.json, data.json and the finetune checkpoint's extra."""
+    from sva_jax.train import programs
+
+    cfg = ckpt_lib.load_config(run_dir)
+    _, extra, _ = ckpt_lib.final_ema(run_dir, "finetune")
     stats = windows.ActionStats.from_json(extra["action_stats"], source=f"{run_dir}: checkpoint extra")
-    act_n, predict_video, encode_frames = _policy_fns(cfg, params, frozen, meta)
-    mcfg = cfg.model_config()
-    uses_trace = (cfg.uses_vae and mcfg.trace_mode != "none") or cfg.model == "dp_tr"
+    scale = extra.get("meta", {}).get("latent_scale")
+    data_json = os.path.join(run_dir, "data.json")
+    robot = ckpt_lib.read_json(data_json).get("robot") if os.path.exists(data_json) else None
+    return cfg, scale, stats, programs.window_spec(cfg), list(robot or programs.data_files(cfg).robot)
+
+
+# ------------------------------------------------------------------- loading
+def load_bundle(run_dir: str) -> PolicyBundle:
+    """The run's policy (EMA weights of its last finetune checkpoint) as a :class:`PolicyBundle`."""
+    if not os.path.isdir(run_dir):
+        raise ckpt_lib.RunFolderError(f"run folder {run_dir!r} does not exist")
+    ckpt_dir = os.path.join(run_dir, "finetune", "checkpoints")
+    if not os.path.isdir(ckpt_dir) or not any(s.isdigit() for s in os.listdir(ckpt_dir)):
+        raise ckpt_lib.RunFolderError(f"{run_dir}: no finetune checkpoint yet (train with actions first)")
+    cfg, scale, stats, window, robot = _read_policy_json(run_dir)
+    family = cfg.family
+    setup = families.Setup(cfg, cfg.model_config(), "finetune", scale)
+    params, _, step = ckpt_lib.final_ema(run_dir, "finetune")
+    frozen = {stage: ckpt_lib.final_ema(run_dir, stage)[0] for stage in family.frozen_stages}
     encoder = TextEncoder(cfg.text)
 
     def act(history, history_mask, trace, lang, key):
         del history_mask  # training windows repeat the first frame the same way, unflagged to the model
-        return stats.unnormalize(act_n(history, trace, lang, key))
+        return stats.unnormalize(family.act(setup, params, frozen, history, trace, lang, key))
 
     def video(history, history_mask, trace, lang, key):
         del history_mask
-        future, actions = predict_video(history, trace, lang, key)
+        future, actions = family.predict_video(setup, params, frozen, history, trace, lang, key)
         return future, stats.unnormalize(actions)
 
-    data_json = os.path.join(run_dir, "data.json")  # absolute paths, written when training started
-    robot = ckpt_lib.read_json(data_json).get("robot") if os.path.exists(data_json) else None
-    robot = robot or programs.data_files(cfg).robot
-    data_dir = os.path.dirname(robot[0]) if robot else ""
-    name = cfg.model + (f"-{mcfg.trace_mode}" if cfg.model == "sva" else "")
-    if cfg.data.trace_span == "fixed":
-        name += "-fixed"
+    encode = None if family.encode_frames is None else functools.partial(family.encode_frames, setup, frozen)
     return PolicyBundle(
-        name=name, model=cfg.model, run_dir=run_dir, step=step, suite=cfg.data.suite, data_dir=data_dir,
-        window=programs.window_spec(cfg), uses_trace=uses_trace, action_stats=stats, act=act,
-        embed_language=lambda texts: encoder(list(texts)).astype(np.float32),
-        predict_video=video if predict_video is not None else None, encode_frames=encode_frames,
+        name=cfg.run_name, model=cfg.model, run_dir=run_dir, step=step, suite=cfg.data.suite,
+        data_dir=os.path.dirname(robot[0]) if robot else "", window=window, uses_trace=family.uses_trace(setup),
+        action_stats=stats, act=act, embed_language=lambda texts: encoder(list(texts)).astype(np.float32),
+        predict_video=video if family.predict_video is not None else None, encode_frames=encode,
     )
 
 
-__all__ = ["predict_batch", "bundle_from_run"]
+__all__ = ["POLICY_FORMAT", "batch_predictor", "load_bundle", "policy_json_path", "write_policy_json"]

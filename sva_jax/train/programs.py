@@ -1,7 +1,9 @@
 """What each (model, stage) trains: parameters, loss, model inputs from loader batches, data sources.
 
 A :class:`Program` is everything the generic loop in :mod:`sva_jax.train.trainer`
-needs to know about one stage, so the loop itself has no model-specific code:
+needs to know about one stage, so the loop itself has no model-specific code.
+The VAE stage is shared; the others come from the model's family record
+(:mod:`sva_jax.models.families`):
 
 =========  ===========  =============================================  ==========================
 stage      models       loss                                           data
@@ -18,6 +20,7 @@ finetune   dp, dp_tr    epsilon MSE on the action chunk                robot fil
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any, Callable
 
 import jax
@@ -27,9 +30,8 @@ from sva_jax.config import TrainConfig
 from sva_jax.data import generate as generate_lib
 from sva_jax.data import windows
 from sva_jax.data.loader import Source
-from sva_jax.models import sva as sva_lib
+from sva_jax.models import families
 from sva_jax.models import vae as vae_lib
-from sva_jax.models.diffusion_policy import DiffusionPolicy
 from sva_jax.models.text import TextEncoder
 from sva_jax.suite import get_suite, task_names
 
@@ -92,6 +94,8 @@ class Program:
     windows_per_batch: int  # loader batch size (VAE: frames come 8 to a window)
     tokens_per_sample: int  # sequence length, for tokens/s
     cached_latents: bool = False  # history / future arrive as cached VAE moments (trainer builds the cache)
+    setup: families.Setup | None = None  # the policy stages: what the family's functions are closed over
+    text: np.ndarray | None = None  # (languages, D) instruction vectors, indexed by the loader's language_id
 
 
 def text_table(cfg: TrainConfig, languages: tuple[str, ...]) -> np.ndarray:
@@ -103,67 +107,48 @@ def _sources(paths: tuple[str, ...], actionless: bool | None) -> tuple[Source, .
     return tuple(Source(p, actionless=True if actionless else None) for p in paths)
 
 
-def build(cfg: TrainConfig, stage: str, files: DataFiles, languages: tuple[str, ...], frozen_meta: dict) -> Program:
-    """The program of ``stage``. ``frozen_meta`` holds what earlier stages measured (``latent_scale``)."""
-    sc = cfg.stage_config(stage)
-    lang = text_table(cfg, languages)
-    if stage == "vae":
-        vcfg = cfg.vae
-        frames_per_window = cfg.data.history + cfg.data.future
-        windows_per_batch = max(1, -(-sc.batch_size // frames_per_window))
+def setup(cfg: TrainConfig, stage: str, latent_scale: float | None) -> families.Setup:
+    """The family's view of ``stage`` of this run (latent cache: training inputs of latent families only)."""
+    on_latents = "vae" in cfg.family.frozen_stages
+    cached = ("history", "future") if on_latents and cfg.latent_cache and stage != "vae" else ()
+    if on_latents and latent_scale is None:
+        raise ValueError(f"model {cfg.model!r} trains on VAE latents: the vae stage's latent scale is needed")
+    return families.Setup(cfg, cfg.model_config(), stage, latent_scale, cached)
 
-        def inputs(batch):
-            frames = np.concatenate([batch["history"], batch["future"]], axis=1)
-            return {"frames": frames.reshape((-1,) + frames.shape[2:])[: sc.batch_size]}
 
-        def loss(params, frozen, batch, key):
-            return vae_lib.loss(params, batch["frames"], key, vcfg)
+def _vae_program(cfg: TrainConfig, files: DataFiles) -> Program:
+    sc, vcfg = cfg.vae_stage, cfg.vae
+    frames_per_window = cfg.data.history + cfg.data.future
+    windows_per_batch = max(1, -(-sc.batch_size // frames_per_window))
 
-        return Program(stage, lambda k: vae_lib.init(k, vcfg), loss, inputs, _sources(files.all, True),
-                       windows_per_batch, vcfg.latent_size**2)
+    def inputs(batch):
+        frames = np.concatenate([batch["history"], batch["future"]], axis=1)
+        return {"frames": frames.reshape((-1,) + frames.shape[2:])[: sc.batch_size]}
 
-    mcfg = cfg.model_config()
-    if cfg.uses_vae:
-        model = sva_lib.SVA(mcfg)
-        scale = float(frozen_meta["latent_scale"])
-        uses_trace = mcfg.trace_mode != "none"
-        video_only = stage == "pretrain"
-        cached = ("history", "future") if cfg.latent_cache else ()
+    def loss(params, frozen, batch, key):
+        return vae_lib.loss(params, batch["frames"], key, vcfg)
 
-        def inputs(batch):
-            out = {"history": batch["history"], "future": batch["future"], "actions": batch["actions"],
-                   "has_actions": batch["has_actions"] & (not video_only)}
-            if uses_trace:
-                out["trace"] = batch["trace"]
-            if mcfg.use_lang:
-                out["lang"] = lang[batch["language_id"]]
-            return out
+    return Program("vae", lambda k: vae_lib.init(k, vcfg), loss, inputs, _sources(files.all, True),
+                   windows_per_batch, vcfg.latent_size**2)
 
-        def loss(params, frozen, batch, key):
-            k_enc, k_mode, k_loss = jax.random.split(key, 3)
-            latents = sva_lib.encode_window_images(frozen["vae"], cfg.vae, scale, batch, k_enc, cached)
-            b = batch["history"].shape[0]
-            mode = sva_lib.MODE_VIDEO if video_only else model.sample_modes(k_mode, b)
-            return model.loss(params, latents, k_loss, mode)
 
-        sources = _sources(files.all, True) if video_only else _sources(files.robot, None) + _sources(files.video, True)
-        return Program(stage, model.init, loss, inputs, sources, sc.batch_size, mcfg.seq_len, bool(cached))
-
-    if stage != "finetune":
+def build(cfg: TrainConfig, stage: str, files: DataFiles, languages: tuple[str, ...],
+          latent_scale: float | None = None) -> Program:
+    """The program of ``stage``. ``latent_scale``: what the vae stage measured (families on VAE latents)."""
+    family = cfg.family
+    if stage not in family.stages:
         raise ValueError(f"model {cfg.model!r} has no stage {stage!r}")
-    model = DiffusionPolicy(mcfg)
-    n_obs = mcfg.n_obs_steps
-
-    def dp_inputs(batch):
-        out = {"obs": batch["history"][:, -n_obs:], "actions": batch["actions"]}
-        if mcfg.cond_mode == "trace":
-            out["trace"] = batch["trace"]
-        if mcfg.cond_mode == "lang":
-            out["lang"] = lang[batch["language_id"]]
-        return out
-
-    def dp_loss(params, frozen, batch, key):
-        return model.loss(params, batch, key)
-
-    return Program(stage, model.init, dp_loss, dp_inputs, _sources(files.robot, None), sc.batch_size, 1)
-
+    if stage == "vae":
+        return _vae_program(cfg, files)
+    s = setup(cfg, stage, latent_scale)
+    text = text_table(cfg, languages)
+    if stage == "pretrain":
+        sources = _sources(files.all, True)
+    else:
+        sources = _sources(files.robot, None) + (_sources(files.video, True) if family.trains_on_video else ())
+    return Program(
+        stage, init=functools.partial(family.init, s), loss=functools.partial(family.loss, s),
+        model_inputs=lambda batch: family.inputs(s, batch, text), sources=sources,
+        windows_per_batch=cfg.stage_config(stage).batch_size, tokens_per_sample=family.tokens_per_sample(s),
+        cached_latents=bool(s.cached), setup=s, text=text,
+    )

@@ -10,6 +10,7 @@ and the loop stops with the last good checkpoint untouched.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import json
 import os
@@ -36,6 +37,7 @@ from sva_jax.suite import get_suite
 from sva_jax.train import checkpoint as ckpt_lib
 from sva_jax.train import flops as flops_lib
 from sva_jax.train import optim, programs, sharding
+from sva_jax.train import policy as policy_lib
 
 Array = Any
 
@@ -152,32 +154,52 @@ def valid_batch(cfg: TrainConfig, paths: tuple[str, ...], spec: windows.WindowSp
         return loader.batch_at({"epoch": 0, "position": 0})
 
 
+def _frames(batch: dict) -> np.ndarray:
+    """Every history and future frame of a batch of windows, (N, H, W, 3)."""
+    frames = np.concatenate([batch["history"], batch["future"]], axis=1)
+    return frames.reshape((-1,) + frames.shape[2:])
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _reconstruct(params: Any, frames: Array, v: vae_lib.VAEConfig) -> Array:
+    return vae_lib.decode(params, vae_lib.encode(params, frames, v)[0], v)
+
+
+def vae_probe(cfg: TrainConfig, ema: Any, batch: dict) -> tuple[dict, np.ndarray]:
+    """Held-out reconstruction PSNR and a grid of frames over their reconstructions."""
+    frames = _frames(batch)
+    recon = _reconstruct(ema, frames, cfg.vae)
+    metrics = {"valid_psnr": float(video_metrics.psnr(_unit(recon), _unit(frames))), "valid_frames": len(frames)}
+    return metrics, _grid([frames[:8], np.clip(recon[:8], -1, 1)])
+
+
+def measure_latent_scale(cfg: TrainConfig, ema: Any, train_frames: np.ndarray) -> float:
+    mean, logvar = jax.jit(lambda p, x: vae_lib.encode(p, x, cfg.vae))(ema, train_frames)
+    return vae_lib.measure_latent_scale(vae_lib.sample(jax.random.PRNGKey(cfg.seed), mean, logvar))
+
+
 def evaluate_vae(cfg: TrainConfig, ema: Any, batch: dict, train_frames: np.ndarray) -> tuple[dict, dict]:
     """Held-out reconstruction PSNR, and the latent scale measured on training frames."""
-    v = cfg.vae
-    frames = np.concatenate([batch["history"], batch["future"]], axis=1).reshape((-1,) + batch["history"].shape[2:])
-    recon = jax.jit(lambda p, x: vae_lib.decode(p, vae_lib.encode(p, x, v)[0], v))(ema, frames)
-    mean, logvar = jax.jit(lambda p, x: vae_lib.encode(p, x, v))(ema, train_frames)
-    scale = vae_lib.measure_latent_scale(vae_lib.sample(jax.random.PRNGKey(cfg.seed), mean, logvar))
-    metrics = {"valid_psnr": float(video_metrics.psnr(_unit(recon), _unit(frames))), "valid_frames": len(frames)}
-    return metrics, {"latent_scale": scale, "samples": _grid([frames[:8], np.clip(recon[:8], -1, 1)])}
+    metrics, samples = vae_probe(cfg, ema, batch)
+    return metrics, {"latent_scale": measure_latent_scale(cfg, ema, train_frames), "samples": samples}
 
 
-def evaluate_policy(cfg: TrainConfig, program: programs.Program, ema: Any, frozen: Any, batch: dict,
-                    meta: dict) -> tuple[dict, np.ndarray | None]:
-    """Held-out action MSE (normalized) and, for video models, PSNR of predicted future frames."""
-    from sva_jax.train import policy as policy_lib
+def evaluate_policy(cfg: TrainConfig, program: programs.Program, predict: Callable, ema: Any, frozen: Any,
+                    batch: dict) -> tuple[dict, np.ndarray | None]:
+    """Held-out action MSE (normalized) and, for video models, PSNR of predicted future frames.
 
-    inputs = jax.tree.map(jnp.asarray, program.model_inputs(batch))
-    key = jax.random.PRNGKey(cfg.seed + 1)
+    ``predict``: :func:`sva_jax.train.policy.batch_predictor` of the program's setup.
+    """
+    lang = program.text[batch["language_id"]]
+    actions, future = predict(ema, frozen, batch["history"], batch["trace"], lang, jax.random.PRNGKey(cfg.seed + 1))
     metrics: dict = {}
-    actions, future = policy_lib.predict_batch(cfg, ema, frozen, meta, inputs, key, with_video=cfg.uses_vae)
     if batch["has_actions"].any():
         valid = batch["action_mask"] & batch["has_actions"][:, None]
         err = np.square(np.asarray(actions) - batch["actions"]).mean(-1)
         metrics["valid_action_mse"] = float((err * valid).sum() / max(valid.sum(), 1))
     image = None
     if future is not None:
+        future = np.asarray(future)
         metrics["valid_video_psnr"] = float(video_metrics.psnr(_unit(future), _unit(batch["future"])))
         n = min(4, len(future))
         image = _grid([batch["history"][:n, -1], *[np.clip(future[:n, k], -1, 1) for k in range(future.shape[1])],
@@ -205,16 +227,24 @@ class StageContext:
                     or (c.time_limit_s and time.perf_counter() - self.started >= c.time_limit_s))
 
 
-def _frozen_for(ctx: StageContext, stage: str) -> tuple[Any, dict]:
-    """The frozen VAE (EMA weights) and what the VAE stage measured, for the latent stages."""
-    if stage == "vae" or not ctx.cfg.uses_vae:
-        return {}, {}
-    done = ckpt_lib.stage_done(ctx.run_dir, "vae")
+def vae_latent_scale(run_dir: str) -> float:
+    """The latent scale the run's finished vae stage measured (its done.json)."""
+    done = ckpt_lib.stage_done(run_dir, "vae")
     if done is None:
-        raise ckpt_lib.RunFolderError(f"{ctx.run_dir}: stage {stage!r} needs a finished 'vae' stage "
-                                      "(run --stage vae, or --stage all)")
-    vae_params, _, _ = ckpt_lib.final_ema(ctx.run_dir, "vae")
-    return {"vae": vae_params}, dict(done["meta"])
+        raise ckpt_lib.RunFolderError(f"{run_dir}: no finished 'vae' stage (run --stage vae, or --stage all)")
+    recorded = done if "latent_scale" in done else done.get("meta", {})  # runs trained before it moved up
+    return float(recorded["latent_scale"])
+
+
+def _frozen_for(ctx: StageContext, stage: str) -> tuple[dict, float | None]:
+    """The family's frozen earlier stages (EMA weights) and, after the vae stage, its latent scale."""
+    needed = [s for s in ctx.cfg.family.frozen_stages if STAGES.index(s) < STAGES.index(stage)]
+    for s in needed:
+        if ckpt_lib.stage_done(ctx.run_dir, s) is None:
+            raise ckpt_lib.RunFolderError(f"{ctx.run_dir}: stage {stage!r} needs a finished {s!r} stage "
+                                          f"(run --stage {s}, or --stage all)")
+    scale = vae_latent_scale(ctx.run_dir) if "vae" in needed else None
+    return {s: ckpt_lib.final_ema(ctx.run_dir, s)[0] for s in needed}, scale
 
 
 def frame_latents(ctx: StageContext, program: programs.Program, frozen: Any) -> list[dict]:
@@ -236,127 +266,211 @@ def frame_latents(ctx: StageContext, program: programs.Program, frozen: Any) -> 
 
 
 def _initial_params(ctx: StageContext, stage: str, program: programs.Program, key: Array) -> Any:
-    """Fresh parameters, or (finetune of a latent model) the pretrained EMA weights when pretraining ran."""
-    if stage == "finetune" and ctx.cfg.uses_vae and ckpt_lib.stage_done(ctx.run_dir, "pretrain"):
+    """Fresh parameters, or (finetune of a family that pretrains) the pretrained EMA weights when pretraining ran."""
+    pretrained = "pretrain" in ctx.cfg.family.stages and ckpt_lib.stage_done(ctx.run_dir, "pretrain")
+    if stage == "finetune" and pretrained:
         params, _, _ = ckpt_lib.final_ema(ctx.run_dir, "pretrain")
         return params
     return program.init(key)
 
 
+@dataclasses.dataclass
+class _StageRun:
+    """One stage within one invocation: what the steps of :func:`run_stage` hand each other."""
+
+    ctx: StageContext
+    stage: str
+    program: programs.Program
+    state: dict
+    frozen: Any
+    shardings: tuple  # (state, frozen)
+    train_step: Callable
+    loader: Loader
+    ckpts: ckpt_lib.StageCheckpoints
+    probe: Callable[[Any, Any], tuple[dict, np.ndarray | None]]  # (ema, frozen) -> held-out metrics, image
+    start: int = 0
+    compiled: Any = None
+    first_batch: Any = None
+    compile_s: float = 0.0
+    flops: float | None = None
+    last_logged: dict = dataclasses.field(default_factory=dict)
+    window_start: float = 0.0  # the current logging window: its start time and steps
+    window_steps: int = 0
+
+    @property
+    def steps(self) -> int:
+        return self.ctx.cfg.stage_config(self.stage).steps
+
+    def close(self) -> None:
+        self.ckpts.close()
+        self.loader.close()
+
+
 def run_stage(ctx: StageContext, stage: str) -> dict:
+    """Train one stage to its last step (resuming from its checkpoint), evaluate it and mark it done."""
+    run = _prepare_stage(ctx, stage)
+    try:
+        _restore(run)
+        _compile(run)
+        _train_steps(run)
+        return _finish_stage(run)
+    finally:
+        run.close()
+
+
+def _prepare_stage(ctx: StageContext, stage: str) -> _StageRun:
+    """Program, fresh (or pretrained) sharded state, frozen weights, loader and checkpoint manager."""
     cfg, mesh = ctx.cfg, ctx.mesh
-    sc = cfg.stage_config(stage)
-    n_dev, n_proc = mesh.devices.size, jax.process_count()
-    frozen, meta = _frozen_for(ctx, stage)
-    program = programs.build(cfg, stage, ctx.files, ctx.languages, meta)
-    batch_rows = program.windows_per_batch
-    if batch_rows % n_dev or batch_rows % n_proc:
-        raise ValueError(f"{stage}: batch of {batch_rows} windows does not split over {n_dev} devices / "
+    frozen, scale = _frozen_for(ctx, stage)
+    program = programs.build(cfg, stage, ctx.files, ctx.languages, scale)
+    rows, n_dev, n_proc = program.windows_per_batch, mesh.devices.size, jax.process_count()
+    if rows % n_dev or rows % n_proc:
+        raise ValueError(f"{stage}: batch of {rows} windows does not split over {n_dev} devices / "
                          f"{n_proc} processes; choose a multiple of {n_dev}")
     stage_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), STAGES.index(stage))
+    sc = cfg.stage_config(stage)
     tx, lr = optim.optimizer(sc, cfg.optim), optim.schedule(sc, cfg.optim)
-
-    params = _initial_params(ctx, stage, program, jax.random.fold_in(stage_key, 10**6))
-    state = init_state(params, tx)
+    state = init_state(_initial_params(ctx, stage, program, jax.random.fold_in(stage_key, 10**6)), tx)
     state_sh = sharding.state_sharding(state, mesh, cfg.fsdp)
-    state = jax.device_put(state, state_sh)
     frozen_sh = sharding.state_sharding(frozen, mesh, False)
-    frozen = jax.device_put(frozen, frozen_sh)
-
-    spec = programs.window_spec(cfg)
+    state, frozen = jax.device_put(state, state_sh), jax.device_put(frozen, frozen_sh)
+    if stage == "finetune":
+        policy_lib.write_policy_json(ctx.run_dir, cfg, scale, ctx.stats, programs.window_spec(cfg), ctx.files.robot,
+                                     ctx.files.video, ctx.languages)
     tables = frame_latents(ctx, program, frozen) if program.cached_latents else None
-    loader = Loader(program.sources, spec, batch_size=batch_rows // n_proc, seed=_host_seed(cfg.seed, stage),
-                    action_stats=ctx.stats, num_workers=cfg.data.num_workers, prefetch=cfg.data.prefetch,
-                    frame_latents=tables)
+    loader = Loader(program.sources, programs.window_spec(cfg), batch_size=rows // n_proc,
+                    seed=_host_seed(cfg.seed, stage), action_stats=ctx.stats, num_workers=cfg.data.num_workers,
+                    prefetch=cfg.data.prefetch, frame_latents=tables)
     ckpts = ckpt_lib.StageCheckpoints(ctx.run_dir, stage, cfg.keep_checkpoints)
+    return _StageRun(ctx, stage, program, state, frozen, (state_sh, frozen_sh),
+                     make_train_step(program.loss, tx, lr, cfg.optim, stage_key), loader, ckpts,
+                     _held_out_probe(ctx, stage, program))
+
+
+def _held_out_probe(ctx: StageContext, stage: str, program: programs.Program) -> Callable:
+    """``(ema, frozen) -> (metrics, image)`` on a fixed batch of held-out windows (loaded on first use)."""
+    cfg, robot = ctx.cfg, stage == "finetune"
+    paths = ctx.files.robot if robot else ctx.files.all
+    batch = functools.cache(lambda: valid_batch(cfg, paths, programs.window_spec(cfg), ctx.stats,
+                                                16 if stage == "vae" else 8, actionless=not robot))
+    if stage == "vae":
+        return lambda ema, frozen: vae_probe(cfg, ema, batch())
+    predict = policy_lib.batch_predictor(program.setup, with_video=True)
+    return lambda ema, frozen: evaluate_policy(cfg, program, predict, ema, frozen, batch())
+
+
+def _restore(run: _StageRun) -> None:
+    """Continue from the stage's latest checkpoint (state and loader position), if there is one."""
+    run.start = run.ckpts.latest_step() or 0
+    if run.start:
+        run.state, extra = run.ckpts.restore(run.start, run.state)
+        run.loader.set_state({**extra["loader"], "seed": run.loader.seed})
+        print(f"{run.stage}: resumed at step {run.start} from {run.ckpts.directory}", file=sys.stderr)
+
+
+def _compile(run: _StageRun) -> None:
+    """Compile the sharded step on the first batch; count its FLOPs."""
+    mesh = run.ctx.mesh
+    state_sh, frozen_sh = run.shardings
+    step_fn = jax.jit(run.train_step, in_shardings=(state_sh, frozen_sh, sharding.batch_sharding(mesh)),
+                      out_shardings=(state_sh, sharding.replicated(mesh)), donate_argnums=(0,))
+    run.first_batch = sharding.global_batch(run.program.model_inputs(next(run.loader)), mesh)
+    t0 = time.perf_counter()
+    run.compiled = step_fn.lower(run.state, run.frozen, run.first_batch).compile()
+    run.compile_s = time.perf_counter() - t0
+    run.flops = step_flops(run.train_step, run.state, run.frozen, run.first_batch)
+
+
+def _train_steps(run: _StageRun) -> None:
+    """The loop: step, then log, sample, checkpoint and stop on budget as the config says."""
+    ctx, cfg, ckpts = run.ctx, run.ctx.cfg, run.ckpts
+    bar = tqdm(total=run.steps, initial=run.start, desc=run.stage, unit="step", file=sys.stderr,
+               disable=not ctx.progress or jax.process_index() != 0)
+    pending = None  # metrics of the previous step, checked one step late so dispatch never stalls
+    run.window_start, run.window_steps = time.perf_counter(), 0
+    batch = run.first_batch
     try:
-        start = ckpts.latest_step() or 0
-        if start:
-            state, extra = ckpts.restore(start, state)
-            loader.set_state({**extra["loader"], "seed": loader.seed})
-            print(f"{stage}: resumed at step {start} from {ckpts.directory}", file=sys.stderr)
-
-        train_step = make_train_step(program.loss, tx, lr, cfg.optim, stage_key)
-        step_fn = jax.jit(
-            train_step,
-            in_shardings=(state_sh, frozen_sh, sharding.batch_sharding(mesh)),
-            out_shardings=(state_sh, sharding.replicated(mesh)),
-            donate_argnums=(0,),
-        )
-        first = sharding.global_batch(program.model_inputs(next(loader)), mesh)
-        t0 = time.perf_counter()
-        lowered = step_fn.lower(state, frozen, first)
-        compiled = lowered.compile()
-        compile_s = time.perf_counter() - t0
-        flops = step_flops(train_step, state, frozen, first)
-        peak = peak_flops(jax.devices()[0], cfg.bf16)
-
-        config_json = config_lib.to_json(cfg)
-
-        def extra_of(step: int) -> dict:
-            return {"stage": stage, "step": step, "loader": loader.get_state(), "meta": meta,
-                    "action_stats": ctx.stats.to_json(), "model": cfg.model, "config": config_json}
-
-        bar = tqdm(total=sc.steps, initial=start, desc=stage, unit="step", file=sys.stderr,
-                   disable=not ctx.progress or jax.process_index() != 0)
-        pending = None  # metrics of the previous step, checked one step late so dispatch never stalls
-        window_t, window_steps = time.perf_counter(), 0
-        last_logged: dict = {}
-        batch = first
-        for step in range(start, sc.steps):
+        for step in range(run.start, run.steps):
             if batch is None:
-                batch = sharding.global_batch(program.model_inputs(next(loader)), mesh)
-            state, metrics = compiled(state, frozen, batch)
-            batch = None
-            window_steps += 1
+                batch = sharding.global_batch(run.program.model_inputs(next(run.loader)), ctx.mesh)
+            run.state, metrics = run.compiled(run.state, run.frozen, batch)
+            batch, run.window_steps = None, run.window_steps + 1
             if pending is not None:
                 _check_finite(pending, ckpts)
-            pending = (step, metrics)
-            done_step = step + 1
-            if done_step % cfg.log_every == 0 or done_step == sc.steps:
+            pending, done = (step, metrics), step + 1
+            if done % cfg.log_every == 0 or done == run.steps:
                 _check_finite(pending, ckpts)
-                host = jax.device_get(metrics)
-                dt = time.perf_counter() - window_t
-                rate = window_steps / dt
-                scalars = {k: float(v) for k, v in host.items() if k != "finite"}
-                scalars["steps_per_s"] = rate
-                scalars["samples_per_s"] = rate * batch_rows
-                scalars["tokens_per_s"] = rate * batch_rows * program.tokens_per_sample
-                if flops and peak:
-                    scalars["mfu"] = flops * rate / (peak * n_dev)
-                if ctx.logger:
-                    ctx.logger.log_scalars(f"train/{stage}", done_step, scalars)
-                bar.set_postfix(loss=f"{scalars['loss']:.4f}", lr=f"{scalars['lr']:.1e}", refresh=False)
-                last_logged = scalars
-                window_t, window_steps = time.perf_counter(), 0
+                _log_train(run, done, metrics, bar)
+            if cfg.sample_every and done % cfg.sample_every == 0 and done < run.steps:
+                _check_finite(pending, ckpts)
+                _log_samples(run, done)
             bar.update(1)
             ctx.steps_run += 1
-            stop = ctx.out_of_budget() and done_step < sc.steps
-            if done_step % cfg.checkpoint_every == 0 or done_step == sc.steps or stop:
+            stop = ctx.out_of_budget() and done < run.steps
+            if done % cfg.checkpoint_every == 0 or done == run.steps or stop:
                 _check_finite(pending, ckpts)
-                ckpts.save(done_step, state, extra_of(done_step))
+                ckpts.save(done, run.state, _extra(run, done))
             if stop:
-                bar.close()
                 ckpts.wait()
-                raise StoppedEarly(f"{stage}: stopped at step {done_step} of {sc.steps} (invocation budget); "
+                raise StoppedEarly(f"{run.stage}: stopped at step {done} of {run.steps} (invocation budget); "
                                    f"checkpoint in {ckpts.directory}; rerun with --resume to continue")
-        bar.close()
-        ckpts.wait()
-
-        info: dict = {"step": sc.steps, "compile_s": compile_s, "train": last_logged, "meta": meta,
-                      "flops_per_step": flops, "devices": n_dev,
-                      "state_bytes_per_device": sharding.bytes_per_device(state)}
-        info.update(_end_of_stage(ctx, stage, program, state["ema"], frozen, meta, loader))
-        if ctx.logger:
-            ctx.logger.log_json(f"stage/{stage}", {k: v for k, v in info.items() if k != "samples"}, step=sc.steps)
-            if info.get("samples") is not None:
-                ctx.logger.log_image(f"samples/{stage}", info["samples"], step=sc.steps)
-        info.pop("samples", None)
-        ckpt_lib.mark_stage_done(ctx.run_dir, stage, info)
-        return info
     finally:
-        ckpts.close()
-        loader.close()
+        bar.close()
+    ckpts.wait()
+
+
+def _log_train(run: _StageRun, step: int, metrics: dict, bar: Any) -> None:
+    """Scalars of ``step`` and throughput since the last log line; starts a new logging window."""
+    n_dev, rows = run.ctx.mesh.devices.size, run.program.windows_per_batch
+    rate = run.window_steps / (time.perf_counter() - run.window_start)
+    scalars = {k: float(v) for k, v in jax.device_get(metrics).items() if k != "finite"}
+    scalars.update(steps_per_s=rate, samples_per_s=rate * rows,
+                   tokens_per_s=rate * rows * run.program.tokens_per_sample)
+    peak = peak_flops(jax.devices()[0], run.ctx.cfg.bf16)
+    if run.flops and peak:
+        scalars["mfu"] = run.flops * rate / (peak * n_dev)
+    if run.ctx.logger:
+        run.ctx.logger.log_scalars(f"train/{run.stage}", step, scalars)
+    bar.set_postfix(loss=f"{scalars['loss']:.4f}", lr=f"{scalars['lr']:.1e}", refresh=False)
+    run.last_logged = scalars
+    run.window_start, run.window_steps = time.perf_counter(), 0
+
+
+def _log_samples(run: _StageRun, step: int) -> None:
+    """Sample images of the current EMA weights on the held-out batch (models that decode images)."""
+    if run.ctx.logger and (run.stage == "vae" or run.ctx.cfg.family.predict_video is not None):
+        _, image = run.probe(run.state["ema"], run.frozen)
+        if image is not None:
+            run.ctx.logger.log_image(f"samples/{run.stage}", image, step=step)
+
+
+def _extra(run: _StageRun, step: int) -> dict:
+    """The JSON item of a checkpoint: enough to continue it (loader position) and to say what made it."""
+    cfg = run.ctx.cfg
+    return {"stage": run.stage, "step": step, "loader": run.loader.get_state(),
+            "action_stats": run.ctx.stats.to_json(), "model": cfg.model, "config": config_lib.to_json(cfg)}
+
+
+def _finish_stage(run: _StageRun) -> dict:
+    """Held-out metrics and samples of the final EMA weights, logged and written to the stage's done.json."""
+    ctx, stage = run.ctx, run.stage
+    metrics, samples = run.probe(run.state["ema"], run.frozen)
+    info: dict = {"step": run.steps, "compile_s": run.compile_s, "train": run.last_logged, "metrics": metrics,
+                  "flops_per_step": run.flops, "devices": ctx.mesh.devices.size,
+                  "state_bytes_per_device": sharding.bytes_per_device(run.state)}
+    if stage == "vae":
+        info["latent_scale"] = measure_latent_scale(ctx.cfg, run.state["ema"], _train_frames(run.loader))
+    if ctx.logger:
+        ctx.logger.log_json(f"stage/{stage}", info, step=run.steps)
+        if samples is not None:
+            ctx.logger.log_image(f"samples/{stage}", samples, step=run.steps)
+    ckpt_lib.mark_stage_done(ctx.run_dir, stage, info)
+    return info
+
+
+def _train_frames(loader: Loader) -> np.ndarray:
+    """Up to 256 training frames (the loader's first batch) on which the latent scale is measured."""
+    return _frames(loader.batch_at({"epoch": 0, "position": 0}))[:256]
 
 
 def _check_finite(pending: tuple[int, dict], ckpts: ckpt_lib.StageCheckpoints) -> None:
@@ -367,25 +481,6 @@ def _check_finite(pending: tuple[int, dict], ckpts: ckpt_lib.StageCheckpoints) -
         where = f"step {last} in {ckpts.directory}" if last is not None else "none written yet"
         raise NonFiniteLoss(f"loss {loss} / gradient norm {gnorm} at step {step + 1}: stopped without applying "
                             f"it; last good checkpoint: {where}")
-
-
-def _end_of_stage(ctx: StageContext, stage: str, program: programs.Program, ema: Any, frozen: Any, meta: dict,
-                  loader: Loader) -> dict:
-    cfg = ctx.cfg
-    spec = programs.window_spec(cfg)
-    if stage == "vae":
-        vb = valid_batch(cfg, ctx.files.all, spec, ctx.stats, 16, actionless=True)
-        train = loader.batch_at({"epoch": 0, "position": 0})
-        train_frames = np.concatenate([train["history"], train["future"]], axis=1)
-        train_frames = train_frames.reshape((-1,) + train_frames.shape[2:])[:256]
-        metrics, out = evaluate_vae(cfg, ema, vb, train_frames)
-        meta.update(latent_scale=out["latent_scale"])
-        return {"metrics": metrics, "meta": dict(meta), "samples": out["samples"]}
-    robot = stage == "finetune"
-    paths = ctx.files.robot if robot else ctx.files.all
-    vb = valid_batch(cfg, paths, spec, ctx.stats, 8, actionless=not robot)
-    metrics, image = evaluate_policy(cfg, program, ema, frozen, vb, meta)
-    return {"metrics": metrics, "samples": image}
 
 
 # -------------------------------------------------------------------------- run
