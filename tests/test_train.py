@@ -182,9 +182,10 @@ def test_cli_refuses_derived_and_conflicting_flags(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:
         parse(argv)
     assert exit_info.value.code == 2
-    err = capsys.readouterr().err
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: "), err
     if "--trace-mode" in argv:
-        assert "TrainConfig.trace_mode" in err
+        assert "TrainConfig.trace_mode" in err[0]
 
 
 def test_format_1_configs_upgrade():

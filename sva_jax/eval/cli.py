@@ -21,9 +21,8 @@ from typing import Sequence
 
 import jax
 import numpy as np
-import tyro
 
-from sva_jax import runtime
+from sva_jax import cli, runtime
 from sva_jax.eval import episodes as episodes_lib
 from sva_jax.eval import outputs
 from sva_jax.eval.config import EvalConfig
@@ -174,11 +173,7 @@ def run(cfg: EvalConfig, policy=None) -> tuple[EvalResults, str]:
 
 def main(argv: Sequence[str] | None = None) -> None:
     runtime.configure()
-    try:
-        cfg = tyro.cli(EvalConfig, args=argv, prog="python -m sva_jax.eval")
-    except ValueError as err:  # EvalConfig.__post_init__
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
+    cfg = cli.parse(EvalConfig, argv, prog="python -m sva_jax.eval")
     try:
         results, out = run(cfg)
     except EvalInputError as err:

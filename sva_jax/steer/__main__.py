@@ -7,43 +7,16 @@ Bad flags or an unusable run print one ``error:`` line and exit with code 2.
 
 from __future__ import annotations
 
-import contextlib
-import io
-import re
 import sys
 from typing import Sequence
 
 
-def _tyro_error(text: str) -> str:
-    """tyro's boxed error message, as one line."""
-    lines = [re.sub(r"^[\s│╭╰─╮╯┃┏┗━]+|[\s│╭╰─╮╯┃┓┛━]+$", "", ln) for ln in text.splitlines()]
-    lines = [ln for ln in lines if ln and not ln.lower().startswith("for full helptext") and set(ln) != {"─"}]
-    lines = [ln for ln in lines if ln.lower() not in ("unrecognized options", "parsing error", "required options",
-                                                       "invalid value", "value error")]
-    cut = [i for i, ln in enumerate(lines) if ln.lower().startswith("argument helptext")]
-    lines = lines[: cut[0]] if cut else lines
-    return "; ".join(lines[:3]) or "bad arguments (see --help)"
-
-
 def parse_args(argv: Sequence[str] | None = None):
     """SteerConfig from the command line; any problem -> one ``error:`` line, exit 2."""
-    import tyro
-
+    from sva_jax import cli
     from sva_jax.steer.service import SteerConfig
 
-    err = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(err):
-            return tyro.cli(SteerConfig, args=argv, prog="python -m sva_jax.steer")
-    except SystemExit as exit_:
-        if exit_.code in (0, None):  # --help
-            sys.stdout.write(err.getvalue())
-            raise
-        print(f"error: {_tyro_error(err.getvalue())}", file=sys.stderr)
-        raise SystemExit(2) from None
-    except ValueError as e:  # SteerConfig.__post_init__
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+    return cli.parse(SteerConfig, argv, prog="python -m sva_jax.steer")
 
 
 def main(argv: Sequence[str] | None = None) -> None:

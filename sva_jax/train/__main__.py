@@ -1,8 +1,10 @@
 """``python -m sva_jax.train [--preset demo] [--model sva] [--trace-mode channel] [--trace-span variable] ...``
 
 Runs the stages vae -> pretrain -> finetune (``--stage`` picks one) of a
-preset; every field of :class:`sva_jax.config.TrainConfig` is a flag
-(``--help`` lists them with the chosen preset's values as defaults).
+preset; every field of :class:`sva_jax.config.TrainConfig` is a flag except
+the model fields that the model's family derives (``--help`` lists them with
+the chosen preset's values as defaults). A bad flag or value prints one
+``error:`` line and exits with code 2.
 """
 
 from __future__ import annotations
@@ -12,8 +14,7 @@ import json
 import sys
 from typing import Sequence
 
-import tyro
-
+from sva_jax import cli
 from sva_jax import config as config_lib
 
 
@@ -24,10 +25,10 @@ class _Preset:
 
 def parse(argv: Sequence[str]) -> config_lib.TrainConfig:
     """``--preset`` picks the defaults, then every other flag applies on top of that preset."""
-    chosen, rest = tyro.cli(_Preset, args=list(argv), return_unknown_args=True, add_help=False,
-                            prog="python -m sva_jax.train")
-    return tyro.cli(config_lib.TrainConfig, default=config_lib.preset(chosen.preset), args=rest,
-                    prog="python -m sva_jax.train", description=__doc__)
+    chosen, rest = cli.parse(_Preset, list(argv), return_unknown_args=True, add_help=False,
+                             prog="python -m sva_jax.train")
+    return cli.parse(config_lib.TrainConfig, rest, default=config_lib.preset(chosen.preset),
+                     prog="python -m sva_jax.train", description=__doc__)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

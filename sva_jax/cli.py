@@ -1,0 +1,49 @@
+"""tyro parsing for the command-line entry points: any bad flag or value is one ``error:`` line, exit 2."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import re
+import sys
+from typing import Any, Sequence
+
+
+def tyro_error(text: str) -> str:
+    """tyro's boxed error message as one line: its first section, and the first suggestion if it makes one."""
+    sections: list[list[str]] = [[]]
+    for line in text.splitlines():
+        inner = re.sub(r"^[\s│┃]+|[\s│┃]+$", "", line)
+        if line.lstrip().startswith(("╭", "╰", "┏", "┗")) or not inner:
+            continue
+        if set(inner) <= set("─━"):
+            sections.append([])
+        else:
+            sections[-1].append(inner)
+    sections = [s for s in sections if s and not s[0].lower().startswith(("for full helptext", "argument helptext"))]
+    if not sections:
+        return "bad arguments (see --help)"
+    message = " ".join(sections[0])
+    for section in sections[1:]:
+        if section[0].lower().startswith("perhaps you meant") and len(section) > 1:
+            message += f" (perhaps you meant {section[1].split()[0]})"
+    return message
+
+
+def parse(cls: Any, args: Sequence[str] | None, **kwargs) -> Any:
+    """``tyro.cli(cls, args=args, **kwargs)``; a problem (a config's ValueError too) -> one ``error:`` line, exit 2."""
+    import tyro
+
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            return tyro.cli(cls, args=args, **kwargs)
+    except SystemExit as exit_:
+        if exit_.code in (0, None):  # --help
+            sys.stdout.write(err.getvalue())
+            raise
+        print(f"error: {tyro_error(err.getvalue())}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except ValueError as e:  # a __post_init__ that tyro did not catch
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
