@@ -267,9 +267,21 @@ def test_nan_loss_stops_with_last_good_checkpoint(data_dir, tmp_path, monkeypatc
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves((state, ema)))
 
 
-def test_bundle_acts_in_environment_units(full_run):
+def test_bundle_acts_in_environment_units(full_run, tmp_path):
     cfg, _ = full_run
     bundle = policy.load_bundle(cfg.run_dir)
+    # A run folder from before policy.json (latent scale under the vae done.json's "meta") loads the same policy.
+    legacy = str(tmp_path / "legacy")
+    shutil.copytree(cfg.run_dir, legacy, ignore=shutil.ignore_patterns("eval"))
+    os.remove(policy.policy_json_path(legacy))
+    done = checkpoint.stage_done(legacy, "vae")
+    done["meta"] = {"latent_scale": done.pop("latent_scale")}
+    checkpoint.write_json(checkpoint.stage_done_path(legacy, "vae"), done)
+    old = policy.load_bundle(legacy)
+    assert (old.name, old.step, old.window, old.data_dir, old.uses_trace) == (
+        bundle.name, bundle.step, bundle.window, bundle.data_dir, bundle.uses_trace)
+    assert old.action_stats.to_json() == bundle.action_stats.to_json()
+    assert old.encode_frames.args[0].latent_scale == bundle.encode_frames.args[0].latent_scale > 0
     assert bundle.model == "sva" and bundle.name == "sva-channel" and bundle.uses_trace and bundle.step == 6
     h, w = bundle.image_hw
     b, hist = 2, bundle.window.history

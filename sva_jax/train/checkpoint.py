@@ -169,6 +169,18 @@ class StageCheckpoints:
         self.manager.close()
 
 
+def vae_latent_scale(run_dir: str) -> float:
+    """The latent scale the run's finished vae stage measured (its done.json)."""
+    done = stage_done(run_dir, "vae")
+    if done is None:
+        raise RunFolderError(f"{run_dir}: no finished 'vae' stage (run --stage vae, or --stage all)")
+    recorded = done if "latent_scale" in done else done.get("meta", {})  # runs trained before it moved up
+    try:
+        return float(recorded["latent_scale"])
+    except (KeyError, TypeError, ValueError):
+        raise RunFolderError(f"{stage_done_path(run_dir, 'vae')}: field 'latent_scale' is missing or not a number")
+
+
 def final_ema(run_dir: str, stage: str) -> tuple[Any, dict, int]:
     """EMA parameters of a stage's last checkpoint (the one done.json names, else the latest)."""
     done = stage_done(run_dir, stage)
@@ -185,5 +197,5 @@ def as_numpy(tree: Any) -> Any:
 
 __all__ = [
     "RunFolderError", "StageCheckpoints", "prepare_run_dir", "load_config", "latest_run_dir", "stage_done",
-    "mark_stage_done", "final_ema",
+    "mark_stage_done", "final_ema", "vae_latent_scale",
 ]

@@ -27,6 +27,7 @@ from sva_jax.data import windows
 from sva_jax.models import families
 from sva_jax.models.text import TextEncoder
 from sva_jax.train import checkpoint as ckpt_lib
+from sva_jax.train import programs
 from sva_jax.train.bundle import PolicyBundle
 
 Array = Any
@@ -99,13 +100,10 @@ def _read_policy_json(run_dir: str) -> tuple[TrainConfig, float | None, windows.
 
 
 def _legacy_policy(run_dir: str):
-    """Runs trained before policy.json existed: config.json, data.json and the finetune checkpoint's extra."""
-    from sva_jax.train import programs
-
+    """Runs trained before policy.json existed: config.json, action_stats.json, data.json, vae/done.json."""
     cfg = ckpt_lib.load_config(run_dir)
-    _, extra, _ = ckpt_lib.final_ema(run_dir, "finetune")
-    stats = windows.ActionStats.from_json(extra["action_stats"], source=f"{run_dir}: checkpoint extra")
-    scale = extra.get("meta", {}).get("latent_scale")
+    stats = windows.ActionStats.load(os.path.join(run_dir, "action_stats.json"))
+    scale = ckpt_lib.vae_latent_scale(run_dir) if "vae" in cfg.family.frozen_stages else None
     data_json = os.path.join(run_dir, "data.json")
     robot = ckpt_lib.read_json(data_json).get("robot") if os.path.exists(data_json) else None
     return cfg, scale, stats, programs.window_spec(cfg), list(robot or programs.data_files(cfg).robot)

@@ -227,15 +227,6 @@ class StageContext:
                     or (c.time_limit_s and time.perf_counter() - self.started >= c.time_limit_s))
 
 
-def vae_latent_scale(run_dir: str) -> float:
-    """The latent scale the run's finished vae stage measured (its done.json)."""
-    done = ckpt_lib.stage_done(run_dir, "vae")
-    if done is None:
-        raise ckpt_lib.RunFolderError(f"{run_dir}: no finished 'vae' stage (run --stage vae, or --stage all)")
-    recorded = done if "latent_scale" in done else done.get("meta", {})  # runs trained before it moved up
-    return float(recorded["latent_scale"])
-
-
 def _frozen_for(ctx: StageContext, stage: str) -> tuple[dict, float | None]:
     """The family's frozen earlier stages (EMA weights) and, after the vae stage, its latent scale."""
     needed = [s for s in ctx.cfg.family.frozen_stages if STAGES.index(s) < STAGES.index(stage)]
@@ -243,7 +234,7 @@ def _frozen_for(ctx: StageContext, stage: str) -> tuple[dict, float | None]:
         if ckpt_lib.stage_done(ctx.run_dir, s) is None:
             raise ckpt_lib.RunFolderError(f"{ctx.run_dir}: stage {stage!r} needs a finished {s!r} stage "
                                           f"(run --stage {s}, or --stage all)")
-    scale = vae_latent_scale(ctx.run_dir) if "vae" in needed else None
+    scale = ckpt_lib.vae_latent_scale(ctx.run_dir) if "vae" in needed else None
     return {s: ckpt_lib.final_ema(ctx.run_dir, s)[0] for s in needed}, scale
 
 
