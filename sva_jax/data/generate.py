@@ -31,9 +31,8 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from sva_jax import runtime
+from sva_jax import io, runtime
 from sva_jax.data import hdf5
-from sva_jax.data import traces
 from sva_jax.sim import env as env_lib
 from sva_jax.sim import expert as expert_lib
 from sva_jax.sim import rollout
@@ -115,9 +114,7 @@ def read_manifest(out: str) -> dict | None:
 
 
 def _write_manifest(out: str, files: dict) -> None:
-    with traces.atomic_output(os.path.join(out, MANIFEST)) as tmp:
-        with open(tmp, "w") as f:
-            json.dump({"format": MANIFEST_FORMAT, "files": files}, f, indent=2)
+    io.write_json(os.path.join(out, MANIFEST), {"format": MANIFEST_FORMAT, "files": files}, indent=2)
 
 
 def pending(out: str, names: Sequence[str]) -> dict[str, str | None]:
@@ -282,8 +279,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     for name, r in report["tasks"].items():
         print(f"{name:45s} {json.dumps(r)}")
     print(f"{report['demos']} demos, {report['frames']} frames in {report['seconds']:.1f} s")
-    with open(os.path.join(cfg.out, "generate_report.json"), "w") as f:
-        json.dump(report, f, indent=2)
+    io.write_json(os.path.join(cfg.out, "generate_report.json"), report, indent=2)
 
 
 if __name__ == "__main__":

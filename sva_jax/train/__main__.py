@@ -1,44 +1,34 @@
 """``python -m sva_jax.train [--preset demo] [--model sva] [--trace-mode channel] [--trace-span variable] ...``
 
 Runs the stages vae -> pretrain -> finetune (``--stage`` picks one) of a
-preset; every field of :class:`sva_jax.config.TrainConfig` is a flag
-(``--help`` lists them with the chosen preset's values as defaults).
+preset; every field of :class:`sva_jax.config.TrainConfig` is a flag except
+the model fields that the model's family derives (``--help`` lists them with
+the chosen preset's values as defaults). A bad flag or value prints one
+``error:`` line and exits with code 2.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from typing import Sequence
 
-import tyro
-
+from sva_jax import cli
 from sva_jax import config as config_lib
 
 
-def _pop_option(argv: list[str], name: str) -> str | None:
-    """Remove ``name VALUE`` / ``name=VALUE`` from argv, returning VALUE."""
-    for i, arg in enumerate(argv):
-        if arg == name and i + 1 < len(argv):
-            value = argv[i + 1]
-            del argv[i : i + 2]
-            return value
-        if arg.startswith(name + "="):
-            del argv[i]
-            return arg.split("=", 1)[1]
-    return None
+@dataclasses.dataclass(frozen=True)
+class _Preset:
+    preset: config_lib.PresetName = "demo"
 
 
 def parse(argv: Sequence[str]) -> config_lib.TrainConfig:
-    argv = list(argv)
-    name = _pop_option(argv, "--preset") or "demo"
-    if name not in config_lib.PRESETS:
-        raise SystemExit(f"error: --preset must be one of {config_lib.PRESETS}, got {name!r}")
-    span = _pop_option(argv, "--trace-span")
-    if span is not None:  # a top-level alias of --data.trace-span, the paper's ablation switch
-        argv += ["--data.trace-span", span]
-    return tyro.cli(config_lib.TrainConfig, default=config_lib.preset(name), args=argv,
-                    prog="python -m sva_jax.train", description=__doc__)
+    """``--preset`` picks the defaults, then every other flag applies on top of that preset."""
+    chosen, rest = cli.parse(_Preset, list(argv), return_unknown_args=True, add_help=False,
+                             prog="python -m sva_jax.train")
+    return cli.parse(config_lib.TrainConfig, rest, default=config_lib.preset(chosen.preset),
+                     prog="python -m sva_jax.train", description=__doc__)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
