@@ -100,7 +100,7 @@ class TrainConfig:
     resume: bool = False  # continue the run in run_dir exactly where it stopped
     overwrite: bool = False  # delete run_dir first (required to reuse a folder without --resume)
     seed: int = 0
-    bf16: bool = False  # bfloat16 compute with float32 master weights (the gpu / paper presets turn it on)
+    bf16: bool = False  # SVA / UVA: bfloat16 compute, float32 master weights; DP / DP-Tr stay float32
     fsdp: bool = False  # shard parameters and optimizer state over the data axis (else replicated)
     latent_cache: bool = True  # SVA / UVA after the VAE stage: encode every frame once (data/latents.py), not per step
     log_every: int = 10

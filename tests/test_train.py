@@ -156,6 +156,18 @@ def test_cli_refuses_occupied_folder_with_exit_2(full_run, capsys):
     assert "already holds a run" in capsys.readouterr().err
 
 
+def test_refused_input_leaves_no_run_folder(data_dir, tmp_path, capsys):
+    """An unusable --data.extra-video file is named in one error line, and the run folder is never made."""
+    bad = tmp_path / "hand_demo.hdf5"
+    bad.write_bytes(b"not hdf5")
+    run_dir = tmp_path / "run"
+    argv = ["--preset", "tiny", "--run-dir", str(run_dir), "--data.data-dir", data_dir, "--data.extra-video", str(bad)]
+    assert train_main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and str(bad) in err[0], err
+    assert not run_dir.exists()
+
+
 def test_cli_parses_presets_and_aliases():
     cfg = parse(["--trace-span", "fixed", "--model", "uva", "--preset", "gpu", "--optim.grad-clip", "0.5"])
     assert cfg.preset == "gpu" and cfg.bf16 and cfg.data.image_size == 128
@@ -377,7 +389,7 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent(
         # Images through the loader (no latent cache: it needs a trained VAE stage); sharding is the same.
         cfg = tiny_config({data!r}, "unused", model=model, latent_cache=False)
         files = programs.data_files(cfg)
-        stats, languages = trainer.dataset_facts(cfg, files, {tmp!r})
+        stats, languages = trainer.dataset_facts(cfg, files, trainer.open_datasets(files), {tmp!r})
         program = programs.build(cfg, "finetune", files, languages, latent_scale=1.0)
         frozen = {{"vae": vae.init(jax.random.PRNGKey(1), cfg.vae)}}
         with Loader(program.sources, programs.window_spec(cfg), batch_size=4, seed=0, action_stats=stats,

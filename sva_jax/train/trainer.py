@@ -110,9 +110,23 @@ def ensure_dataset(cfg: TrainConfig) -> None:
     sharding.sync_hosts("dataset ready")
 
 
-def dataset_facts(cfg: TrainConfig, files: programs.DataFiles, run_dir: str) -> tuple[windows.ActionStats, tuple]:
-    """Action statistics (computed once per run, then read back) and the sorted instruction list."""
-    datasets = [hdf5.read_dataset(p, actionless=(p in files.video) or None) for p in files.all]
+def open_datasets(files: programs.DataFiles) -> list:
+    """Every data file of the run, opened and checked (hdf5.DatasetError names a file that cannot be used)."""
+    datasets: list = []
+    try:
+        for p in files.all:
+            datasets.append(hdf5.read_dataset(p, actionless=(p in files.video) or None))
+    except BaseException:
+        for d in datasets:
+            d.close()
+        raise
+    return datasets
+
+
+def dataset_facts(cfg: TrainConfig, files: programs.DataFiles, datasets: list,
+                  run_dir: str) -> tuple[windows.ActionStats, tuple]:
+    """Action statistics (computed once per run, then read back) and the sorted instruction list;
+    closes ``datasets`` (the :func:`open_datasets` of ``files``)."""
     try:
         languages = tuple(sorted({d.info.language for d in datasets}))
         stats_file = os.path.join(run_dir, "action_stats.json")
@@ -483,10 +497,17 @@ def train(cfg: TrainConfig, progress: bool = True, devices: list | None = None) 
     """
     cfg.check()
     sharding.maybe_initialize_distributed()
-    ensure_dataset(cfg)  # first: a data folder it refuses leaves no run folder behind
-    run_dir = ckpt_lib.prepare_run_dir(cfg)
+    # Every input is checked before the run folder is made, so a refused start leaves nothing behind.
+    ensure_dataset(cfg)
     files = programs.data_files(cfg)
-    stats, languages = dataset_facts(cfg, files, run_dir)
+    datasets = open_datasets(files)
+    try:
+        run_dir = ckpt_lib.prepare_run_dir(cfg)
+    except BaseException:
+        for d in datasets:
+            d.close()
+        raise
+    stats, languages = dataset_facts(cfg, files, datasets, run_dir)
     mesh = sharding.make_mesh(devices)
     results: dict = {}
     log_path = None
