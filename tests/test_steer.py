@@ -29,7 +29,7 @@ HW = (32, 32)
 MAX_STEPS = 8  # one replanning step of the expert
 TASK = get_suite("tiny")[0].name
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SCREENSHOT = os.path.join(REPO, "docs", "steer.png")
+DOCS_SCREENSHOT = os.path.join(REPO, "docs", "steer.png")  # refreshed only with SVA_JAX_UPDATE_DOCS=1
 
 
 @pytest.fixture(scope="module")
@@ -213,8 +213,9 @@ def _chromium():
 
 
 @pytest.mark.slow
-def test_page_draw_run_and_screenshot(served):
+def test_page_draw_run_and_screenshot(served, tmp_path):
     chromium, chromedriver = _chromium()
+    shot = DOCS_SCREENSHOT if os.environ.get("SVA_JAX_UPDATE_DOCS") == "1" else str(tmp_path / "steer.png")
     from selenium import webdriver
     from selenium.webdriver.common.action_chains import ActionChains
     from selenium.webdriver.common.by import By
@@ -261,9 +262,9 @@ def test_page_draw_run_and_screenshot(served):
         # Hold on the last frame, so the screenshot shows the whole path drawn over the video.
         driver.execute_script("play(false); seek(state.video.length - 1);")
         time.sleep(0.5)  # the progress bar's transition
-        os.makedirs(os.path.dirname(SCREENSHOT), exist_ok=True)
-        driver.save_screenshot(SCREENSHOT)
-        assert os.path.getsize(SCREENSHOT) > 10_000
+        os.makedirs(os.path.dirname(shot), exist_ok=True)
+        driver.save_screenshot(shot)
+        assert os.path.getsize(shot) > 10_000
 
         # The downloadable trace is an evaluator --traces file; a saved one loads back (rescaled to the image).
         drawn = driver.execute_script("return traceDocument()")
