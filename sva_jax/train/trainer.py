@@ -125,24 +125,20 @@ def open_datasets(files: programs.DataFiles) -> list:
 
 def dataset_facts(cfg: TrainConfig, files: programs.DataFiles, datasets: list,
                   run_dir: str) -> tuple[windows.ActionStats, tuple]:
-    """Action statistics (computed once per run, then read back) and the sorted instruction list;
-    closes ``datasets`` (the :func:`open_datasets` of ``files``)."""
-    try:
-        languages = tuple(sorted({d.info.language for d in datasets}))
-        stats_file = os.path.join(run_dir, "action_stats.json")
-        if os.path.exists(stats_file):
-            stats = windows.ActionStats.load(stats_file)
-        else:
-            stats = windows.ActionStats.from_datasets(datasets, split="train")
-            if jax.process_index() == 0:
-                stats.save(stats_file)
-                ckpt_lib.write_json(os.path.join(run_dir, "data.json"), {
-                    "robot": [os.path.abspath(p) for p in files.robot],
-                    "video": [os.path.abspath(p) for p in files.video], "languages": list(languages)})
-        return stats, languages
-    finally:
-        for d in datasets:
-            d.close()
+    """Action statistics (computed once per run, then read back) and the sorted instruction list, from
+    ``datasets`` (the :func:`open_datasets` of ``files``)."""
+    languages = tuple(sorted({d.info.language for d in datasets}))
+    stats_file = os.path.join(run_dir, "action_stats.json")
+    if os.path.exists(stats_file):
+        stats = windows.ActionStats.load(stats_file)
+    else:
+        stats = windows.ActionStats.from_datasets(datasets, split="train")
+        if jax.process_index() == 0:
+            stats.save(stats_file)
+            ckpt_lib.write_json(os.path.join(run_dir, "data.json"), {
+                "robot": [os.path.abspath(p) for p in files.robot],
+                "video": [os.path.abspath(p) for p in files.video], "languages": list(languages)})
+    return stats, languages
 
 
 def _host_seed(seed: int, stage: str) -> int:
@@ -503,11 +499,10 @@ def train(cfg: TrainConfig, progress: bool = True, devices: list | None = None) 
     datasets = open_datasets(files)
     try:
         run_dir = ckpt_lib.prepare_run_dir(cfg)
-    except BaseException:
+        stats, languages = dataset_facts(cfg, files, datasets, run_dir)
+    finally:
         for d in datasets:
             d.close()
-        raise
-    stats, languages = dataset_facts(cfg, files, datasets, run_dir)
     mesh = sharding.make_mesh(devices)
     results: dict = {}
     log_path = None
