@@ -10,9 +10,10 @@ import argparse
 import os
 import time
 
+from sva_jax import runtime
+
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+os.environ["XLA_FLAGS"] = runtime.cpu_xla_flags(os.environ.get("XLA_FLAGS", ""))
 
 import jax
 import numpy as np

@@ -5,7 +5,7 @@ ROOT=${ROOT:-runs/gpu-session}
 LOG=${LOG:-/tmp/gpu_session.log}
 end=$((SECONDS + ${1:-540}))
 while (( SECONDS < end )); do
-  grep -q "done (status" "$LOG" 2>/dev/null && break
+  grep -qE "done \(status|FAILED" "$LOG" 2>/dev/null && break
   sleep 10
 done
 cat "$LOG"

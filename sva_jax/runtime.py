@@ -2,8 +2,9 @@
 
 * On CPU, XLA's fusion emitters make MJX programs 10-20x slower to compile
   and run: ``--xla_cpu_use_fusion_emitters=false`` is added to ``XLA_FLAGS``
-  unless the user's flags already mention that option. The flag only
-  concerns XLA's CPU backend, so it is harmless on GPU.
+  unless the user's flags already mention that option. Only on a CPU-only
+  install: XLA builds that ship with GPU plugins may not know the option
+  and abort on an unknown flag (jaxlib 0.11 does).
 * JAX's persistent compilation cache is on, so a second invocation (a
   resumed training chunk, an evaluation after training) loads compiled
   programs instead of compiling them again: ``JAX_COMPILATION_CACHE_DIR`` if
@@ -57,7 +58,8 @@ def cache_dir() -> str | None:
 
 def configure() -> None:
     """Apply the settings above to this process (call before any JAX computation)."""
-    os.environ["XLA_FLAGS"] = cpu_xla_flags(os.environ.get("XLA_FLAGS", ""))
+    if not _accelerator_plugin():
+        os.environ["XLA_FLAGS"] = cpu_xla_flags(os.environ.get("XLA_FLAGS", ""))
     folder = cache_dir()
     if folder is None:
         return

@@ -281,3 +281,15 @@ def test_configure_sets_the_flag_and_the_cache_folder_before_jax_starts(tmp_path
     flags, folder = proc.stdout.splitlines()[-2:]
     assert flags == "--xla_dump_to=/nonexistent --xla_cpu_use_fusion_emitters=false"  # added once, idempotent
     assert folder == str(tmp_path / "cache")
+
+
+def test_configure_leaves_xla_flags_alone_with_a_gpu_plugin(monkeypatch):
+    """XLA builds shipped with GPU plugins may abort on the CPU option (jaxlib 0.11: 'Unknown flag in XLA_FLAGS')."""
+    monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/nonexistent")
+    monkeypatch.setenv("SVA_JAX_CACHE", "0")
+    monkeypatch.setattr(runtime, "_accelerator_plugin", lambda: True)
+    runtime.configure()
+    assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/nonexistent"
+    monkeypatch.setattr(runtime, "_accelerator_plugin", lambda: False)
+    runtime.configure()
+    assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/nonexistent --xla_cpu_use_fusion_emitters=false"
