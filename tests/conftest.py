@@ -2,14 +2,17 @@
 
 import os
 
+from sva_jax import runtime  # imports no JAX
+
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-flags = os.environ.get("XLA_FLAGS", "")
-if "xla_cpu_use_fusion_emitters" not in flags:
-    os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_use_fusion_emitters=false").strip()
+os.environ["XLA_FLAGS"] = runtime.cpu_xla_flags(os.environ.get("XLA_FLAGS", ""))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 import pytest  # noqa: E402
+
+GENERATED_HW = (16, 16)
+GENERATED_MAX_STEPS = 120
 
 
 @pytest.fixture(scope="session")
@@ -19,3 +22,36 @@ def tiny_physics_env():
     from sva_jax.suite import get_suite
 
     return env_lib.TabletopEnv(get_suite("tiny"), env_lib.EnvConfig(render=False))
+
+
+@pytest.fixture(scope="session")
+def generated_tiny(tmp_path_factory):
+    """The tiny suite generated once (3 demos per task: 2 train, 1 valid; 16x16; 120 steps), shared by the
+    generator's tests and the execution tests. The folder is one an interrupted earlier run left: its manifest
+    marks the first task's file as being written, and that file is truncated (the generator must redo it).
+
+    Returns ``(cfg, report, stderr)``. batch=3: the expert fails one bowl demo, and the replacement round
+    (3 worlds) reuses the compiled 3-world rollout instead of compiling a second shape.
+    """
+    import contextlib
+    import io
+    import json
+
+    from sva_jax.data import generate, hdf5
+    from sva_jax.suite import get_suite
+
+    out = str(tmp_path_factory.mktemp("generated_tiny"))
+    first = generate.task_path(out, get_suite("tiny")[0].name)
+    hdf5.write_episodes(first, [hdf5.synthetic_episode(12, (8, 8))], hdf5.DatasetAttrs("a task", "a_task"))
+    with open(first, "rb") as f:
+        data = f.read()
+    with open(first, "wb") as f:
+        f.write(data[: len(data) // 2])
+    with open(os.path.join(out, generate.MANIFEST), "w") as f:
+        json.dump({"format": generate.MANIFEST_FORMAT, "files": {os.path.basename(first): "writing"}}, f)
+    cfg = generate.GenerateConfig(suite="tiny", demos=3, valid=1, out=out, image_size=GENERATED_HW[0], batch=3,
+                                  max_steps=GENERATED_MAX_STEPS)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        report = generate.generate(cfg)
+    return cfg, report, err.getvalue()

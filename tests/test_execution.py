@@ -7,7 +7,7 @@ history mask as the training window cut from that demo at that step. Also:
 ``--traces train`` on the eval CLI path, argument errors of
 ``python -m sva_jax.data.generate``, and ``sva_jax.runtime``.
 
-One tiny dataset (6 tasks x 2 demos, 16x16) is generated once and one MJX
+One tiny dataset (6 tasks x 3 demos, 16x16; the session's, tests/conftest.py) is generated once and one MJX
 replanning step is compiled for the replay.
 """
 
@@ -38,15 +38,11 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("exec_data"))
-    # batch=3: the expert fails one bowl demo, and the replacement round (3 worlds) then reuses the compiled
-    # 3-world rollout instead of compiling a second shape (about half the generation time on 2 cores).
-    cfg = generate.GenerateConfig(suite="tiny", demos=2, valid=1, out=out, image_size=HW[0], batch=3,
-                                  max_steps=MAX_STEPS)
-    report = generate.generate(cfg)
-    assert all(report["tasks"][t.name]["kept"] == 2 for t in TASKS)
-    return out
+def data_dir(generated_tiny):
+    cfg, report, _ = generated_tiny
+    assert (cfg.image_size, cfg.image_size) == HW and cfg.max_steps == MAX_STEPS
+    assert all(report["tasks"][t.name]["kept"] == cfg.demos for t in TASKS)
+    return cfg.out
 
 
 def _demo_record(data_dir, episode):
@@ -199,8 +195,8 @@ def test_traces_train_uses_the_training_demos_and_held_out_the_valid_ones(data_d
     assert episodes_lib.trace_set_name("some/dir/mine.json") == "mine"
     got = {}
     for traces_arg, split in (("train", "train"), ("held_out", "valid")):
-        eps = cli.build_episodes(EvalConfig(traces=traces_arg, seeds=2), "tiny", HW, data_dir)
-        assert len(eps) == len(TASKS) * 2  # one demo per task in each split, two seeds each
+        eps = cli.build_episodes(EvalConfig(traces=traces_arg, seeds=2, traces_per_task=1), "tiny", HW, data_dir)
+        assert len(eps) == len(TASKS) * 2  # one demo per task from each split, two seeds each
         assert [e.repeat for e in eps] == [0, 1] * len(TASKS)
         for e in eps:
             file, name = e.trace_id.split(":")

@@ -10,30 +10,22 @@ import pytest
 
 from sva_jax.data import generate, hdf5
 from sva_jax.sim import camera as camera_lib
+from sva_jax.suite import get_suite
 
-TASKS = ("open_the_drawer_of_the_cabinet", "turn_on_the_stove")
+TASKS = tuple(t.name for t in get_suite("tiny"))
 
 
 @pytest.fixture(scope="module")
-def generated(tmp_path_factory):
-    """One generation into a folder that an interrupted earlier run left: its manifest marks the first
-    task's file as being written, and that file is truncated."""
-    out = str(tmp_path_factory.mktemp("gen"))
-    unfinished = generate.task_path(out, TASKS[0])
-    _truncated_file(unfinished)
-    _manifest(out, {os.path.basename(unfinished): "writing"})
-    cfg = generate.GenerateConfig(suite="tiny", demos=3, valid=1, out=out, image_size=24, batch=6, tasks=TASKS,
-                                  max_steps=45, max_attempts=1)
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err):
-        report = generate.generate(cfg)
-    return cfg, report, err.getvalue()
+def generated(generated_tiny):
+    """The session's tiny-suite generation (tests/conftest.py): 3 demos per task, the first task's file left
+    truncated and marked as being written by an interrupted earlier run."""
+    return generated_tiny
 
 
 @pytest.mark.slow
 def test_generated_files_follow_the_schema(generated):
     cfg, report, _ = generated
-    assert report["demos"] == 6 and report["frames"] > 0
+    assert report["demos"] == 3 * len(TASKS) and report["frames"] > 0
     assert generate.read_manifest(cfg.out) == {os.path.basename(generate.task_path(cfg.out, n)): "done" for n in TASKS}
     for name in TASKS:
         assert report["tasks"][name]["kept"] == 3
@@ -43,7 +35,7 @@ def test_generated_files_follow_the_schema(generated):
             assert ds.split("train") == ("demo_0", "demo_1") and ds.split("valid") == ("demo_2",)
             demo = ds.demos["demo_0"]
             T = demo.num_samples
-            assert demo.actions.shape == (T, 7) and demo.images.shape == (T, 24, 24, 3)
+            assert demo.actions.shape == (T, 7) and demo.images.shape == (T, cfg.image_size, cfg.image_size, 3)
             assert demo.images.dtype == np.uint8 and demo.images.std() > 3
             assert demo.dones[-1] == 1 and demo.rewards[-1] == 1.0 and demo.dones[:-1].sum() == 0
             # The stored EE pixel track is the camera projection of the stored EE positions.
