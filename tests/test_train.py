@@ -238,7 +238,7 @@ def test_paper_preset_uses_libero10_actions_and_libero90_video():
 
 def test_dataset_is_regenerated_when_an_excluded_tasks_file_is_missing(data_dir, tmp_path, monkeypatch):
     calls = []
-    monkeypatch.setattr(trainer.generate_lib, "generate", lambda gcfg: calls.append(gcfg))
+    monkeypatch.setattr(trainer.generate_lib, "generate", lambda gcfg, todo: calls.append((gcfg, todo)))
     excluded = get_suite("tiny")[0].name
     cfg = tiny_config(data_dir, str(tmp_path / "r"))
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, exclude_tasks=(excluded,)))
@@ -249,7 +249,8 @@ def test_dataset_is_regenerated_when_an_excluded_tasks_file_is_missing(data_dir,
     os.remove(programs.task_file(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=partial)),
                                  excluded))
     trainer.ensure_dataset(dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=partial)))
-    assert [c.out for c in calls] == [partial]  # evaluation needs the excluded task's held-out demos
+    assert [c.out for c, _ in calls] == [partial]  # evaluation needs the excluded task's held-out demos
+    assert calls[0][1] == {excluded: None}  # what is missing, surveyed once and handed to the generator
 
 
 def test_nan_loss_stops_with_last_good_checkpoint(data_dir, tmp_path, monkeypatch):

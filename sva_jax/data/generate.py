@@ -121,7 +121,11 @@ def pending(out: str, names: Sequence[str]) -> dict[str, str | None]:
     """Tasks of ``names`` whose file in ``out`` must be (re)generated: {name: None (no file) or why the
     existing file is the generator's own unfinished output}. Raises :class:`DataFolderError` for a file
     that cannot be read and is not (the manifest ``sva_generate.json`` in ``out`` says) such output."""
-    files = read_manifest(out) if os.path.isdir(out) else None
+    return _pending(out, names, read_manifest(out) if os.path.isdir(out) else None)
+
+
+def _pending(out: str, names: Sequence[str], files: dict | None) -> dict[str, str | None]:
+    """:func:`pending` with the folder's manifest already read (``files``: None without one)."""
     todo: dict[str, str | None] = {}
     for name in names:
         path = task_path(out, name)
@@ -158,8 +162,11 @@ def _episodes_from(traj: dict, final, k: int) -> hdf5.DemoArrays | None:
     )
 
 
-def generate(cfg: GenerateConfig) -> dict:
-    """Write the suite's datasets; returns counts (kept / failed per task) and throughput."""
+def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> dict:
+    """Write the suite's datasets; returns counts (kept / failed per task) and throughput.
+
+    ``todo``: :func:`pending` of the selected tasks when the caller has just computed it (the trainer), so the
+    folder's files are opened once; else it is computed here."""
     cfg.check()
     tasks = get_suite(cfg.suite)
     if cfg.tasks:
@@ -167,10 +174,12 @@ def generate(cfg: GenerateConfig) -> dict:
         if unknown:
             raise ValueError(f"--tasks: {unknown} not in suite {cfg.suite!r}; known: {[t.name for t in tasks]}")
         tasks = tuple(t for t in tasks if t.name in cfg.tasks)
-    redo = pending(cfg.out, [t.name for t in tasks])  # refuses foreign unreadable files before writing anything
+    files = read_manifest(cfg.out) if os.path.isdir(cfg.out) else None
+    # Refuses foreign unreadable files before writing anything.
+    redo = _pending(cfg.out, [t.name for t in tasks], files) if todo is None else todo
     ours = not os.path.isdir(cfg.out) or not os.listdir(cfg.out)
     os.makedirs(cfg.out, exist_ok=True)
-    manifest = {} if ours else read_manifest(cfg.out)
+    manifest = {} if ours else files
     if ours:
         _write_manifest(cfg.out, manifest)
     for name, problem in redo.items():

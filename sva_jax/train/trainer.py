@@ -97,7 +97,8 @@ def ensure_dataset(cfg: TrainConfig) -> None:
     generator's own unfinished output (excluded tasks too: evaluation reads their held-out demos); any
     other unreadable file raises generate.DataFolderError. Process 0 writes; every process waits for it."""
     d = cfg.data
-    if generate_lib.pending(d.resolved_dir(), [t.name for t in get_suite(d.suite)]):
+    todo = generate_lib.pending(d.resolved_dir(), [t.name for t in get_suite(d.suite)])
+    if todo:
         missing = [p for p in d.extra_video if not os.path.exists(p)]
         if missing:
             raise FileNotFoundError(f"data.extra_video: {missing} do not exist")
@@ -106,7 +107,7 @@ def ensure_dataset(cfg: TrainConfig) -> None:
             generate_lib.generate(generate_lib.GenerateConfig(
                 suite=d.suite, demos=d.demos, valid=d.valid, out=d.resolved_dir(), image_size=d.image_size,
                 seed=cfg.seed, max_steps=d.max_episode_steps,
-            ))
+            ), todo=todo)
     sharding.sync_hosts("dataset ready")
 
 
