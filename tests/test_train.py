@@ -114,25 +114,31 @@ def test_mcap_log_has_losses_and_samples(full_run):
 
 
 def test_resume_equals_uninterrupted(full_run, tmp_path):
-    """Finetune stopped after 3 of 6 steps and resumed ends bit-identical to the uninterrupted run."""
+    """A chain of step-limited invocations ends bit-identical to the uninterrupted run: the first stops exactly
+    at the end of pretrain, the second starts finetune and stops after 4 of its 6 steps, the third finishes."""
     cfg_full, _ = full_run
     run_dir = str(tmp_path / "resumed")
     os.makedirs(run_dir)
-    for name in ("config.json", "action_stats.json", "data.json", "vae", "pretrain"):  # stages before finetune
+    for name in ("config.json", "action_stats.json", "data.json", "vae"):  # the VAE stage as the full run left it
         src = os.path.join(cfg_full.run_dir, name)
         (shutil.copytree if os.path.isdir(src) else shutil.copy)(src, os.path.join(run_dir, name))
-    cfg = dataclasses.replace(cfg_full, run_dir=run_dir, resume=True, max_steps_per_invocation=3)
+    cfg = dataclasses.replace(cfg_full, run_dir=run_dir, resume=True, max_steps_per_invocation=2)
     first = trainer.train(cfg, progress=False)
-    assert "stopped_early" in first and "finetune" not in first
+    assert "stopped_early" in first and "pretrain" in first and "finetune" not in first
+    assert checkpoint.stage_done(run_dir, "pretrain")["step"] == 2
+    assert checkpoint.StageCheckpoints(run_dir, "finetune").latest_step() is None  # not one step over budget
+    second = trainer.train(dataclasses.replace(cfg, max_steps_per_invocation=4), progress=False)
+    assert "stopped_early" in second and "finetune" not in second
     assert checkpoint.stage_done(run_dir, "finetune") is None
-    assert checkpoint.StageCheckpoints(run_dir, "finetune").latest_step() == 3
-    second = trainer.train(dataclasses.replace(cfg, max_steps_per_invocation=0), progress=False)
-    assert second["finetune"]["step"] == 6
-    _, state_a, ema_a, extra_a = _final(cfg_full.run_dir)
-    _, state_b, ema_b, extra_b = _final(run_dir)
-    for a, b in zip(jax.tree.leaves((state_a, ema_a)), jax.tree.leaves((state_b, ema_b))):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert extra_a["loader"] == extra_b["loader"]
+    assert checkpoint.StageCheckpoints(run_dir, "finetune").latest_step() == 4
+    third = trainer.train(dataclasses.replace(cfg, max_steps_per_invocation=0), progress=False)
+    assert third["finetune"]["step"] == 6
+    for stage in ("pretrain", "finetune"):
+        _, state_a, ema_a, extra_a = _final(cfg_full.run_dir, stage)
+        _, state_b, ema_b, extra_b = _final(run_dir, stage)
+        for a, b in zip(jax.tree.leaves((state_a, ema_a)), jax.tree.leaves((state_b, ema_b))):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        assert extra_a["loader"] == extra_b["loader"]
 
 
 def test_run_folder_rules(full_run):

@@ -523,6 +523,9 @@ def train(cfg: TrainConfig, progress: bool = True, devices: list | None = None) 
                 results[stage] = done
                 continue
             try:
+                if ctx.out_of_budget():  # the previous stage ended exactly on the budget: not one step more
+                    raise StoppedEarly(f"{stage}: not started (invocation budget spent); rerun with --resume "
+                                       "to continue")
                 results[stage] = run_stage(ctx, stage)
             except StoppedEarly as e:
                 print(str(e), file=sys.stderr)
