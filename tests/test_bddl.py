@@ -125,7 +125,7 @@ def test_unbalanced_parenthesis(tmp_path):
          "wooden_cabinet_1_bottom_region: the cabinet proxy has one drawer"),
         ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl", ":fixtures", "wine_rack_1: racks"),
         ("libero90", "STUDY_SCENE4_pick_up_the_book_on_the_left_and_place_it_on_top_of_the_shelf.bddl", ":objects",
-         "category 'black_book' has no proxy"),
+         "black_book_1: unknown object category 'black_book'"),
         ("libero90", "LIVING_ROOM_SCENE6_put_the_chocolate_pudding_to_the_left_of_the_plate.bddl", ":goal",
          "placing at a table region (living_room_table_plate_left_region)"),
         ("libero90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it.bddl", ":goal",

@@ -392,7 +392,8 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
             if cat in NOT_MODELLED:
                 raise UnsupportedTask(file, field, f"{inst}: {NOT_MODELLED[cat]} (category {cat!r})")
             if cat not in PROXY:
-                raise UnsupportedTask(file, field, f"{inst}: category {cat!r} has no proxy")
+                kind = "fixture" if field == ":fixtures" else "object"
+                raise UnsupportedTask(file, field, f"{inst}: unknown {kind} category {cat!r}")
             if PROXY[cat] not in table:
                 kind = "fixture" if field == ":fixtures" else "object"
                 raise UnsupportedTask(file, field, f"{inst}: our proxy {PROXY[cat]!r} is not a {kind}")
