@@ -1,9 +1,10 @@
 """Scripted-expert success on the libero10 / libero90 suites (MJX on CPU, no rendering).
 
     XLA_FLAGS=--xla_cpu_use_fusion_emitters=false JAX_PLATFORMS=cpu \
-        python experiments/libero_expert.py [--states 2] [--scenes KITCHEN_SCENE1 ...]
+        python experiments/libero_expert.py [--states 2] [--scenes KITCHEN_SCENE1 ...] [--tasks NAME ...]
 
-One batch per scene: every task of the scene x ``--states`` initial states (seed 0).
+One batch per scene: every task of the scene (or those of ``--tasks``, full task names)
+x ``--states`` initial states (seed 0).
 """
 
 import argparse
@@ -47,9 +48,11 @@ def main():
     ap.add_argument("--suites", nargs="+", default=["libero10", "libero90"])
     ap.add_argument("--states", type=int, default=2)
     ap.add_argument("--scenes", nargs="*", default=None)
+    ap.add_argument("--tasks", nargs="*", default=None)
     args = ap.parse_args()
     for suite in args.suites:
-        for scene, tasks in scenes(get_suite(suite)).items():
+        chosen = [t for t in get_suite(suite) if not args.tasks or t.name in args.tasks]
+        for scene, tasks in scenes(chosen).items():
             if args.scenes and scene not in args.scenes:
                 continue
             t0 = time.time()

@@ -1,6 +1,7 @@
 """BDDL reader and the libero10 / libero90 suites: parsing, mapping, errors, coverage, scene builds."""
 
 import os
+import types
 
 import jax
 import mujoco
@@ -119,15 +120,18 @@ def test_unbalanced_parenthesis(tmp_path):
 @pytest.mark.parametrize(
     "suite, name, field, reason",
     [
-        ("libero10", "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it.bddl", ":fixtures",
-         "microwave_1: hinged doors are not modelled"),
+        ("libero10", "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it.bddl", ":init",
+         "(Open microwave_1): microwave_1 has no articulation in our proxy"),
+        ("libero90", "KITCHEN_SCENE7_put_the_white_bowl_on_the_plate.bddl", ":init",
+         "(On white_bowl_1 microwave_1_top_side): only placements on the table"),
+        ("libero10", "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy.bddl", ":goal",
+         "desk_caddy_1_back_contain_region: the desk caddy proxy is a solid block: its compartments are not modelled"),
         ("libero90", "KITCHEN_SCENE1_open_the_bottom_drawer_of_the_cabinet.bddl", ":goal",
          "wooden_cabinet_1_bottom_region: the cabinet proxy has one drawer"),
-        ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl", ":fixtures", "wine_rack_1: racks"),
-        ("libero90", "STUDY_SCENE4_pick_up_the_book_on_the_left_and_place_it_on_top_of_the_shelf.bddl", ":objects",
-         "black_book_1: unknown object category 'black_book'"),
-        ("libero90", "LIVING_ROOM_SCENE6_put_the_chocolate_pudding_to_the_left_of_the_plate.bddl", ":goal",
-         "placing at a table region (living_room_table_plate_left_region)"),
+        ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl", ":init",
+         "white_cabinet_1_bottom_region: the cabinet proxy has one drawer"),
+        ("libero90", "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_under_the_cabinet_shelf.bddl", ":goal",
+         "wooden_two_layer_shelf_1_bottom_region: the shelf proxy is a solid block"),
         ("libero90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it.bddl", ":goal",
          "putting things in a drawer is not modelled"),
     ],
@@ -180,6 +184,93 @@ def test_unsupported_in_a_well_formed_variant(tmp_path):
                     "(On moka_pot_1 kitchen_table_moka_pot_init_region) (In moka_pot_1 chefmate_8_frypan_1)")
     with pytest.raises(bddl.UnsupportedTask, match=r"\(:init\) \(In moka_pot_1 chefmate_8_frypan_1\)"):
         bddl.to_task(bddl.parse(path))
+
+
+RIGHT_OF_PLATE = "LIVING_ROOM_SCENE6_put_the_chocolate_pudding_to_the_right_of_the_plate.bddl"
+STACK_IN_TRAY = "LIVING_ROOM_SCENE4_stack_the_left_bowl_on_the_right_bowl_and_place_them_in_the_tray.bddl"
+
+
+def _forward(sc, placed: dict[str, tuple[float, float, float]]):
+    """The fields the predicates read, from MuJoCo C with the named objects at (x, y, z) (the rest parked)."""
+    d = mujoco.MjData(sc.mj_model)
+    d.qpos[:] = sc.home_qpos
+    for name, pos in placed.items():
+        adr = sc.entities[name].qpos_adr
+        d.qpos[adr : adr + 7] = (*pos, 1.0, 0.0, 0.0, 0.0)
+    mujoco.mj_forward(sc.mj_model, d)
+    return types.SimpleNamespace(**{k: jax.numpy.asarray(getattr(d, k)) for k in ("xpos", "xmat", "qpos", "qvel")})
+
+
+def test_table_region_goal_is_an_area_with_its_box():
+    from sva_jax.sim import predicates
+
+    t = bddl.to_task(bddl.parse(_bundled("libero90", RIGHT_OF_PLATE)))
+    area = "living_room_table_plate_right_region"
+    assert t.goal == (Atom("On", ("chocolate_pudding_1", area)),)
+    e = t.entity(area)
+    assert e.category == categories.TABLE_AREA and categories.is_area(e.category)
+    np.testing.assert_allclose((e.region.x, e.region.y), ((0.1, 0.2), (0.05, 0.15)))
+    sc = scene_lib.build_scene([t])
+    assert sc.entities[area].geoms == ()  # nothing to collide with
+    goal = predicates.goal_arrays(sc, t)
+    assert int(goal.code[0]) == predicates.ON_AREA
+    np.testing.assert_allclose(goal.params[0, :2], (0.05, 0.05), atol=1e-6)
+    z = scene_lib.TABLE_Z + categories.OBJECTS["chocolate_pudding"].base_offset
+    holds = lambda x, y, z: bool(predicates.atom_values(goal, _forward(sc, {"chocolate_pudding_1": (x, y, z)}))[0])
+    assert holds(0.17, 0.12, z)  # inside the box, on the table
+    assert not holds(0.17, -0.1, z)  # to the left of the plate
+    assert not holds(0.25, 0.1, z)  # behind the box
+    assert not holds(0.15, 0.1, z + 0.08)  # above it, not on the table
+    # Objects may start inside an area: it is no body (the plate's region touches this one).
+    validate(t)
+
+
+def test_stack_is_built_bottom_first_and_bowls_support():
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates
+
+    t = bddl.to_task(bddl.parse(_bundled("libero90", STACK_IN_TRAY)))
+    assert t.goal == (Atom("On", ("akita_black_bowl_1", "akita_black_bowl_2")),
+                      Atom("In", ("akita_black_bowl_2", "wooden_tray_1")))
+    assert [expert_lib.stack_level(t, a) for a in t.goal] == [1, 0]
+    sc = scene_lib.build_scene([t])
+    phases = expert_lib.phases_for(sc, t)
+    site = lambda n: sc.entities[n].site
+    assert phases[0].anchor == site("akita_black_bowl_2") and phases[4].anchor == site("wooden_tray_1")  # lower bowl first
+    assert phases[8].anchor == site("akita_black_bowl_1") and phases[12].anchor == site("akita_black_bowl_2")
+    goal = predicates.goal_arrays(sc, t)
+    bowl = categories.OBJECTS["akita_black_bowl"]
+    z0 = scene_lib.TABLE_Z + bowl.base_offset
+    d = _forward(sc, {"akita_black_bowl_2": (0.0, 0.0, z0), "akita_black_bowl_1": (0.005, 0.0, z0 + 2 * bowl.top_height)})
+    assert bool(predicates.atom_values(goal, d)[0])  # on the lower bowl's top
+    d = _forward(sc, {"akita_black_bowl_2": (0.0, 0.0, z0), "akita_black_bowl_1": (0.1, 0.0, z0)})
+    assert not bool(predicates.atom_values(goal, d)[0])  # beside it
+
+
+def test_stack_cycle_is_refused(tmp_path):
+    text = open(_bundled("libero90", STACK_IN_TRAY)).read()
+    old = "(In akita_black_bowl_2 wooden_tray_1_contain_region)"
+    assert old in text
+    path = tmp_path / STACK_IN_TRAY
+    path.write_text(text.replace(old, "(On akita_black_bowl_2 akita_black_bowl_1)"))
+    with pytest.raises(bddl.UnsupportedTask, match=r"\(:goal\) akita_black_bowl_1 and akita_black_bowl_2: .*cycle"):
+        bddl.to_task(bddl.parse(str(path)))
+
+
+def test_standing_book_is_gripped_across_its_thickness():
+    """A book is too wide for the jaw along its face: the expert grips it across its 3 cm thickness
+    whatever its yaw (LIBERO turns books by up to -90 degrees), so it passes the expert's limit."""
+    from sva_jax.sim import expert as expert_lib
+
+    book = categories.OBJECTS["black_book"]
+    assert 2 * max(categories.half_extents(book)) > expert_lib.MAX_GRASP_SPAN
+    assert expert_lib.long_grasp(book) and expert_lib.grasp_span(book) == pytest.approx(0.03)
+    assert not expert_lib.long_grasp(categories.OBJECTS["butter"])  # a box that fits keeps its old grasp
+    assert expert_lib.grasp_span(categories.OBJECTS["chefmate_8_frypan"]) > expert_lib.MAX_GRASP_SPAN
+    t = bddl.to_task(bddl.parse(_bundled("libero90", "STUDY_SCENE4_pick_up_the_book_on_the_left_and_place_it_on_top_of_the_shelf.bddl")))
+    assert libero.expert_limit(t) is None
+    phases = expert_lib.phases_for(scene_lib.build_scene([t]), t)
+    assert all(p.long_grasp and p.align_yaw for p in phases[:3]) and not phases[3].long_grasp
 
 
 def test_expert_limit_reason_in_coverage():
@@ -273,3 +364,35 @@ def test_expert_puts_two_objects_in_one_basket_in_mjx():
         assert np.asarray(predicates.atom_values(goal, data))[:2].all()  # both In the basket
         soup, cheese = (np.asarray(data.xpos[env.scene.entities[n].body]) for n in ("alphabet_soup_1", "cream_cheese_1"))
         assert np.linalg.norm(soup[:2] - cheese[:2]) > 0.04  # side by side, not one inside the other
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("suite, name, moved", [
+    # a table-region goal: the pudding ends inside the area box, on the table
+    ("libero90", RIGHT_OF_PLATE[:-5], ("chocolate_pudding_1",)),
+    # a stack built bottom first: the right bowl into the tray, then the left bowl onto it
+    ("libero90", STACK_IN_TRAY[:-5], ("akita_black_bowl_2", "akita_black_bowl_1")),
+])
+def test_expert_solves_new_libero_goals_in_mjx(suite, name, moved):
+    """Region goals and stacks end to end in MJX, one world each (~30-45 s each on CPU)."""
+    from sva_jax.sim import env as env_lib
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates, rollout
+
+    task = next(t for t in get_suite(suite) if t.name == name)
+    env = env_lib.TabletopEnv([task], env_lib.EnvConfig(render=False))
+    tb, plans = env.task_batch([0]), expert_lib.plan_batch(env, [0])
+
+    @jax.jit
+    def run(keys, tb, plans):
+        return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=task.max_steps)
+
+    keys = jax.random.split(jax.random.PRNGKey(1), 1)
+    start = jax.vmap(env.reset)(keys, tb)
+    final, _ = run(keys, tb, plans)
+    assert bool(final.success[0]) and not bool(start.success[0]), int(final.step[0])
+    data = jax.tree.map(lambda x: x[0], final.data)
+    assert np.asarray(predicates.atom_values(predicates.goal_arrays(env.scene, task), data)).all()
+    for obj in moved:  # every object the goal moves has left its placement region
+        e, pos = task.entity(obj), np.asarray(data.xpos[env.scene.entities[obj].body])
+        assert not (e.region.x[0] <= pos[0] <= e.region.x[1] and e.region.y[0] <= pos[1] <= e.region.y[1]), obj

@@ -40,6 +40,13 @@ def test_check_ok_bundled_file(capsys):
     assert _check(capsys, _bundled()) == (0, [OK_LINE], [])
 
 
+def test_check_ok_table_region_goal(capsys):
+    path = os.path.join(libero.BDDL_DIR, "libero_90", "LIVING_ROOM_SCENE6_put_the_chocolate_pudding_to_the_right_of_the_plate.bddl")
+    assert _check(capsys, path) == (0, [
+        "OK LIVING_ROOM_SCENE6_put_the_chocolate_pudding_to_the_right_of_the_plate: 4 objects, 0 fixtures, "
+        "goal (On chocolate_pudding_1 living_room_table_plate_right_region)"], [])
+
+
 def test_check_unknown_category_named_as_written(tmp_path, capsys):
     path = _replaced(tmp_path, "moka_pot_1 - moka_pot", "moka_pot_1 - Foo_Bar")
     assert _check(capsys, path) == (2, [], [f"error: {path}: (:objects) moka_pot_1: unknown object category 'Foo_Bar'"])

@@ -77,6 +77,23 @@ class ExpertState:
 
 
 ROW_CLEARANCE = 0.05  # extra height above a target that already holds a row-mate
+GRASP_CLEARANCE = 0.01  # the jaw must open this much wider than what it spans
+MAX_GRASP_SPAN = 2 * scene_lib.FINGER_MAX - GRASP_CLEARANCE
+
+
+def grasp_span(category: categories.ObjectCategory) -> float:
+    """What a centred top-down grasp of ``category`` spans: a box too long for the jaw (a standing
+    book) is gripped across its short side (:func:`long_grasp`), anything else across its widest
+    horizontal extent (the expert turns the jaw only to a box's frame)."""
+    hx, hy = categories.half_extents(category)
+    return 2 * min(hx, hy) if long_grasp(category) else 2 * max(hx, hy)
+
+
+def long_grasp(category: categories.ObjectCategory) -> bool:
+    """Whether a box's long side does not fit the jaw, so it is always gripped across its short
+    side whatever its yaw (``Phase.long_grasp``); other boxes keep the jaw nearest their frame."""
+    hx, hy = categories.half_extents(category)
+    return any(p.kind == "box" and p.collide for p in category.parts) and 2 * max(hx, hy) > MAX_GRASP_SPAN
 
 
 def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float, float, float] | None = None) -> list[Phase]:
@@ -95,10 +112,14 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
         release = tc.top_height + oc.base_offset + g + 0.012
         above = tc.top_height + 2 * oc.base_offset + g + 0.06
     if slot is None:
+        hx, hy = categories.half_extents(oc)
+        pick = dict(align_yaw=boxy)
+        if long_grasp(oc):
+            pick = dict(align_yaw=True, long_grasp=True, turn=0.5 * math.pi if hx >= hy else 0.0)
         return [
-            Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, align_yaw=boxy),
-            Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, align_yaw=boxy),
-            Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, align_yaw=boxy),
+            Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
+            Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
+            Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
             Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015),
             Phase(t.site, (0.0, 0.0, max(above, g + 0.14)), CLOSE, speed=0.8, tol=0.012),
             Phase(t.site, (0.0, 0.0, release), CLOSE, speed=0.4, tol=0.008),
@@ -188,12 +209,27 @@ def _knob(scene, fixture: str, turn_on: bool, start: float) -> list[Phase]:
     return phases
 
 
+def stack_level(task: Task, atom) -> int:
+    """How many objects that the goal itself moves lie below where ``atom`` puts its object (0 for
+    any other atom): a stack is built bottom first ("stack the left bowl on the right bowl and
+    place them in the tray" puts the right bowl in the tray first)."""
+    if atom.predicate not in ("On", "In"):
+        return 0
+    moved = {a.args[0]: a.args[1] for a in task.goal if a.predicate in ("On", "In")}
+    level, below = 0, atom.args[1]
+    while below in moved and level <= len(moved):  # bddl.to_task refuses cycles; the bound guards others
+        level, below = level + 1, moved[below]
+    return level
+
+
 def phases_for(scene, task: Task) -> list[Phase]:
     """The phase list that solves ``task`` (goal atoms are solved in order, except that a fixture
-    receiving a row of objects is worked first: the row would stand in its lever's way)."""
+    receiving a row of objects is worked first: the row would stand in its lever's way; and that a
+    stack is built bottom first, :func:`stack_level`)."""
     slots = row_slots(task)
     row_targets = {a.args[1] for a in task.goal if a.predicate in ("On", "In") and a.args[0] in slots}
-    goal = sorted(task.goal, key=lambda a: not (a.predicate not in ("On", "In") and a.args[0] in row_targets))
+    goal = sorted(task.goal, key=lambda a: (not (a.predicate not in ("On", "In") and a.args[0] in row_targets),
+                                            stack_level(task, a)))
     phases: list[Phase] = []
     for atom in goal:
         pred, args = atom.predicate, atom.args

@@ -1,4 +1,4 @@
-"""Goal predicates in JAX: On / In / Open / Close / TurnOn / TurnOff.
+"""Goal predicates in JAX: On / In / Open / Close / TurnOn / TurnOff (On a table area too).
 
 A task's goal is compiled on the host into fixed-size :class:`GoalArrays`
 (one row per atom, padded to ``MAX_ATOMS``) so that worlds with different
@@ -22,6 +22,7 @@ Array = Any
 
 MAX_ATOMS = 4
 CODES = {"On": 1, "In": 2, "Open": 3, "Close": 4, "TurnOn": 5, "TurnOff": 6}
+ON_AREA = 7  # On a goal area (categories.TABLE_AREA): inside its box, resting on the table
 
 ON_Z_TOLERANCE = (-0.015, 0.02)  # bottom of the object vs top of the support (m)
 SETTLED_SPEED = 0.15  # m/s: a placed object must be at rest, not falling through
@@ -49,7 +50,11 @@ def goal_arrays(scene, task: Task) -> GoalArrays:
             b = scene.entities[atom.args[1]]
             a_cat, b_cat = categories.lookup(a.category), categories.lookup(b.category)
             a_dof, b_body = a.dof_adr, b.body
-            if atom.predicate == "On":
+            if atom.predicate == "On" and categories.is_area(b.category):
+                r = task.entity(atom.args[1]).region
+                code = ON_AREA
+                params = [0.5 * (r.x[1] - r.x[0]), 0.5 * (r.y[1] - r.y[0]), a_cat.base_offset, 0.0]
+            elif atom.predicate == "On":
                 params = [b_cat.support_radius, b_cat.top_height, a_cat.base_offset, 0.0]
             else:
                 params = [b_cat.inner_half[0], b_cat.inner_half[1], b_cat.rim_height, 0.0]
@@ -86,8 +91,12 @@ def atom_values(goal: GoalArrays, data) -> Array:
         # In: inside the container's inner box, expressed in the container's frame.
         local = rb.T @ (pa - pb)
         inside = (jnp.abs(local[0]) <= p[0]) & (jnp.abs(local[1]) <= p[1]) & (local[2] > 0.0) & (local[2] <= p[2] + 0.02)
+        # On an area: inside its box (its frame), bottom resting on the table top (the area's origin).
+        area_gap = local[2] - p[2]
+        on_area = ((jnp.abs(local[0]) <= p[0]) & (jnp.abs(local[1]) <= p[1]) & (area_gap >= ON_Z_TOLERANCE[0])
+                   & (area_gap <= ON_Z_TOLERANCE[1]) & settled)
         q = data.qpos[qpos_adr]
-        values = jnp.stack([jnp.array(True), on, inside & settled, q >= p[0], q <= p[0], q >= p[0], q <= p[0]])
+        values = jnp.stack([jnp.array(True), on, inside & settled, q >= p[0], q <= p[0], q >= p[0], q <= p[0], on_area])
         return values[code]
 
     return jax.vmap(one)(goal.code, goal.a_body, goal.a_dof, goal.b_body, goal.qpos_adr, goal.params)

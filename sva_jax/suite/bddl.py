@@ -7,8 +7,13 @@ error, both naming the file and the field:
 * :class:`BDDLError`: the file is malformed (a missing section, a bad
   ``:ranges``, an unknown predicate, an undeclared name);
 * :class:`UnsupportedTask`: the file is well formed but asks for something our
-  simulator cannot express (a hinged door, a second drawer, a category with no
-  proxy, a goal relative to a table region). No goal atom is ever dropped.
+  simulator cannot express (a second drawer, a category with no proxy, a
+  container compartment). No goal atom is ever dropped.
+
+A goal On a region of the table ("to the right of the plate") targets an
+area entity named like the region (category ``table_area``: no geoms, its box
+is the region's ``:ranges``). A stack (On an object that is itself placed) is
+solved bottom first by the expert.
 
 Frames. LIBERO samples a region ``(:ranges ((x_min y_min x_max y_max)))``
 relative to the workspace offset, which for its kitchen table is (0, 0, 0.90):
@@ -281,15 +286,12 @@ PROXY = {
         "akita_black_bowl", "white_bowl", "plate", "basket", "butter", "cream_cheese", "alphabet_soup",
         "tomato_sauce", "ketchup", "milk", "orange_juice", "chocolate_pudding", "new_salad_dressing",
         "porcelain_mug", "red_coffee_mug", "white_yellow_mug", "wooden_tray", "moka_pot", "chefmate_8_frypan",
-        "wooden_cabinet", "white_cabinet", "flat_stove", "wooden_two_layer_shelf",
+        "wooden_cabinet", "white_cabinet", "flat_stove", "wooden_two_layer_shelf", "black_book", "yellow_book",
+        "microwave", "wine_rack", "desk_caddy", "wine_bottle",
     )
 }
-# Categories we know we cannot model, with the reason (better than "no proxy").
-NOT_MODELLED = {
-    "microwave": "hinged doors are not modelled",
-    "desk_caddy": "multi-compartment containers are not modelled",
-    "wine_rack": "racks (slanted bottle slots) are not modelled",
-}
+# Categories we know we cannot model, with the reason (better than "unknown").
+NOT_MODELLED: dict[str, str] = {}
 
 # Yaw of our proxy = LIBERO yaw + offset (radians), for proxies whose front differs.
 # LIBERO's wooden cabinet faces +x at yaw 0 (its files turn it by pi); its white cabinet
@@ -309,6 +311,7 @@ REGION_ROLES = {
     "wooden_cabinet": _CABINET_REGIONS,
     "white_cabinet": _CABINET_REGIONS,
     "wooden_two_layer_shelf": {"top_side": "support"},
+    "microwave": {}, "wine_rack": {}, "desk_caddy": {},
 }
 REGION_UNSUPPORTED = {
     ("wooden_cabinet", "middle_region"): "the cabinet proxy has one drawer (LIBERO's top drawer)",
@@ -317,6 +320,11 @@ REGION_UNSUPPORTED = {
     ("white_cabinet", "bottom_region"): "the cabinet proxy has one drawer (LIBERO's top drawer)",
     ("wooden_two_layer_shelf", "top_region"): "the shelf proxy is a solid block: its compartments are not modelled",
     ("wooden_two_layer_shelf", "bottom_region"): "the shelf proxy is a solid block: its compartments are not modelled",
+    ("microwave", "heating_region"): "the microwave proxy is a solid block: its door and inside are not modelled",
+    ("microwave", "top_side"): "the microwave proxy's top is not a support here",
+    ("wine_rack", "top_region"): "the wine rack proxy is a solid block: its bottle slots are not modelled",
+    **{("desk_caddy", f"{side}_contain_region"): "the desk caddy proxy is a solid block: its compartments are not modelled"
+       for side in ("front", "back", "left", "right")},
 }
 IN_DRAWER_REASON = "putting things in a drawer is not modelled (the drawer proxy is a front panel, not a container)"
 
@@ -351,8 +359,9 @@ def _shrink_to_clear(fixtures: tuple[Entity, ...], objects: tuple[Entity, ...]) 
     the task stays invalid and ``validate`` names the pair.
     """
     objs = list(objects)
+    bodies = [f for f in fixtures if not categories.is_area(f.category)]  # an area has nothing to clear
     for i in range(len(objs)):
-        for other in list(fixtures) + objs[:i]:
+        for other in bodies + objs[:i]:
             j = objs.index(other) if other in objs else None
             for s in [1.0 - 0.1 * k for k in range(11)]:
                 a = _scaled(objs[i], s)
@@ -453,8 +462,10 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
         if ent not in regions:
             raise UnsupportedTask(file, ":init", f"{ent} has no (On {ent} <table region>) placement")
 
-    # Goal atoms, with region arguments mapped to the entities they belong to.
+    # Goal atoms, with region arguments mapped to the entities they belong to; a region of the
+    # table becomes an area entity of its own (categories.TABLE_AREA) named like the region.
     goal: list[Atom] = []
+    areas: dict[str, Entity] = {}
     for atom in problem.goal:
         pred, args = atom[0].lower(), list(atom[1:])
         text = f"({' '.join(atom)})"
@@ -463,7 +474,17 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
         if pred in ("on", "in"):
             if args[0] not in problem.objects:
                 raise UnsupportedTask(file, ":goal", f"{text}: {args[0]} is not an object")
-            if args[1] in problem.regions:
+            region = problem.regions.get(args[1])
+            if region is not None and is_table(region.target):
+                if pred != "on":
+                    raise UnsupportedTask(file, ":goal", f"{text}: a table region ({args[1]}) takes On, not {atom[0]}")
+                if len(region.ranges) != 1:
+                    raise UnsupportedTask(file, ":goal", f"{text}: {region.name} needs exactly one :ranges box, "
+                                          f"has {len(region.ranges)}")
+                x0, y0, x1, y1 = region.ranges[0]
+                areas[args[1]] = Entity(args[1], categories.TABLE_AREA, Region((x0, x1), (y0, y1)))
+                proxy[args[1]] = categories.TABLE_AREA
+            elif args[1] in problem.regions:
                 target, role = resolve(args[1], ":goal", text)
                 if pred == "in" and role == "drawer":
                     raise UnsupportedTask(file, ":goal", f"{args[1]}: {IN_DRAWER_REASON}")
@@ -502,14 +523,21 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
         except ValueError as e:
             raise UnsupportedTask(file, ":goal", f"{names} all go {atoms[0].predicate} {target}, but do not fit "
                                   f"side by side: {e}") from None
-    for a in goal:  # a stack: the lower object must not be moved after the upper one lands on it
-        if a.predicate in ("On", "In") and a.args[0] in targets:
-            raise UnsupportedTask(file, ":goal", f"{a}: stacks (an object that is itself a target) are not modelled")
+    moved = {a.args[0]: a.args[1] for a in goal if a.predicate in ("On", "In")}
+    for a in goal:  # a stack: the expert moves the lower object first (sim/expert.py), so no cycles
+        below, seen = a.args[0], [a.args[0]]
+        while below in moved:
+            below = moved[below]
+            if below in seen:
+                raise UnsupportedTask(file, ":goal", f"{' and '.join(seen)}: each is to go on another (a cycle)")
+            seen.append(below)
+        if a.predicate in ("On", "In") and a.args[0] in targets and len(targets[a.args[0]]) > 1:
+            raise UnsupportedTask(file, ":goal", f"{a}: a row on an object that is itself moved is not modelled")
 
     def entity(inst: str) -> Entity:
         return Entity(inst, proxy[inst], regions[inst], joint_init=joint_init.get(inst))
 
-    fixtures = tuple(entity(n) for n in problem.fixtures if n in proxy)
+    fixtures = tuple(entity(n) for n in problem.fixtures if n in proxy) + tuple(areas.values())
     objects = _shrink_to_clear(fixtures, tuple(entity(n) for n in problem.objects))
     try:
         return Task(name=name, scene=scene, language=problem.language, objects=objects, fixtures=fixtures,

@@ -78,6 +78,9 @@ class FixtureCategory:
     container: bool = False
     inner_half: tuple[float, float] = (0.0, 0.0)
     rim_height: float = 0.0
+    # A goal area (LIBERO's table regions, "to the right of the plate"): no geoms and no footprint;
+    # On holds inside the box of the task entity's region, at rest on the table (see TABLE_AREA).
+    area: bool = False
 
 
 DARK = (0.12, 0.12, 0.13, 1.0)
@@ -101,13 +104,16 @@ def _basket_parts(half: float, wall: float, height: float, rgba) -> tuple[Part, 
 OBJECTS: dict[str, ObjectCategory] = {
     c.name: c
     for c in (
+        # Bowls are solid frustums: one stacks on another's flat top (LIBERO's "stack the bowls").
         ObjectCategory(
             "akita_black_bowl", (Part("prism", (0.024, 0.033, 0.02, 12), rgba=DARK),), mass=0.12,
             base_offset=0.02, top_height=0.02, footprint_radius=0.035, grasp_height=0.002,
+            support=True, support_radius=0.02,
         ),
         ObjectCategory(
             "white_bowl", (Part("prism", (0.024, 0.033, 0.02, 12), rgba=WHITE),), mass=0.12,
             base_offset=0.02, top_height=0.02, footprint_radius=0.035, grasp_height=0.002,
+            support=True, support_radius=0.02,
         ),
         ObjectCategory(
             "plate", (Part("prism", (0.058, 0.064, 0.006, 16), rgba=WHITE),), mass=0.25,
@@ -184,6 +190,15 @@ OBJECTS.update({
             "chefmate_8_frypan", (Part("prism", (0.075, 0.09, 0.02, 16), rgba=DARK),),
             mass=0.6, base_offset=0.02, top_height=0.02, footprint_radius=0.092, grasp_height=0.0,
         ),
+        ObjectCategory(  # a book standing on its bottom edge: 10 cm wide, 3 cm thick, 14 cm tall,
+            # gripped near its top across its thickness (sim/expert.py: long_grasp)
+            "black_book", (Part("box", (0.05, 0.015, 0.07), rgba=DARK),), mass=0.15,
+            base_offset=0.07, top_height=0.07, footprint_radius=0.053, grasp_height=0.045,
+        ),
+        ObjectCategory(  # wine bottle, 22 cm tall, narrowing to the neck (no supported task moves it yet)
+            "wine_bottle", (Part("prism", (0.034, 0.015, 0.11, 12), rgba=(0.2, 0.3, 0.15, 1.0)),), mass=0.4,
+            base_offset=0.11, top_height=0.11, footprint_radius=0.036, grasp_height=0.03,
+        ),
         ObjectCategory(  # shallow tray, 3 cm walls
             "wooden_tray", _basket_parts(0.09, 0.006, 0.03, WOOD), mass=0.5,
             base_offset=0.0, top_height=0.034, footprint_radius=0.13, container=True, support=True,
@@ -203,6 +218,7 @@ OBJECTS.update({
     c.name: c
     for c in (
         _recoloured("milk", "orange_juice", (0.95, 0.55, 0.1, 1.0)),
+        _recoloured("black_book", "yellow_book", YELLOW),
         _recoloured("white_mug", "porcelain_mug", WHITE),  # LIBERO's "white mug"
         _recoloured("white_mug", "red_coffee_mug", RED),
         _recoloured("white_mug", "white_yellow_mug", WHITE,  # a yellow band, visual only
@@ -260,6 +276,27 @@ FIXTURES["wooden_two_layer_shelf"] = FixtureCategory(  # a solid block: its two 
     "wooden_two_layer_shelf", (Part("box", (0.09, 0.12, 0.1), (0.0, 0.0, 0.1), WOOD),),
     footprint_radius=0.15, support=True, support_radius=0.06, top_height=0.2,
 )
+
+# Fixtures that LIBERO's scenes hold but whose insides no supported task uses yet: solid blocks of
+# about their size (boxes: they collide with the fingers only). What they cannot do (a door, a
+# bottle slot, a compartment) is refused by suite/bddl.py with the reason.
+for _name, _half, _rgba in (
+    ("microwave", (0.13, 0.1, 0.09), (0.85, 0.85, 0.85, 1.0)),  # its door (LIBERO: facing -y at yaw 0) is not modelled
+    ("wine_rack", (0.09, 0.12, 0.08), WOOD),  # its slanted bottle slots are not modelled
+    ("desk_caddy", (0.1, 0.07, 0.05), WOOD),  # its four compartments are not modelled
+):
+    FIXTURES[_name] = FixtureCategory(_name, (Part("box", _half, (0.0, 0.0, _half[2]), _rgba),),
+                                      footprint_radius=math.hypot(_half[0], _half[1]) + 0.002)
+
+# The category of goal areas on the table: an entity of it is a region box of the task, its body
+# (at the box centre, on the table top) has no geoms, nothing collides with it.
+TABLE_AREA = "table_area"
+FIXTURES[TABLE_AREA] = FixtureCategory(TABLE_AREA, (), footprint_radius=0.0, support=True, area=True)
+
+
+def is_area(category: str) -> bool:
+    """Whether ``category`` is a goal area (no body to collide with or to overlap)."""
+    return bool(getattr(FIXTURES.get(category), "area", False))
 
 
 def lookup(category: str) -> ObjectCategory | FixtureCategory:

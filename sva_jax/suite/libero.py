@@ -14,7 +14,7 @@ import functools
 import os
 import sys
 
-from sva_jax.sim import scene as scene_lib
+from sva_jax.sim import expert as expert_lib
 from sva_jax.suite import bddl, categories
 from sva_jax.suite.task import Task
 
@@ -23,7 +23,6 @@ SUITE_DIRS = {"libero10": "libero_10", "libero90": "libero_90"}
 # Episode limits (20 Hz control steps) of LIBERO's usual evaluation: longer for the
 # two-stage libero10 tasks.
 MAX_STEPS = {"libero10": 520, "libero90": 400}
-GRASP_CLEARANCE = 0.01  # the jaw must open this much wider than the object
 
 
 def files(suite: str) -> list[str]:
@@ -34,20 +33,15 @@ def files(suite: str) -> list[str]:
     return sorted(os.path.join(d, f) for f in os.listdir(d) if f.endswith(".bddl"))
 
 
-def jaw_width(category: categories.ObjectCategory) -> float:
-    """Widest horizontal extent of an object's colliding parts: what a centred top-down grasp must span."""
-    return 2 * max(categories.half_extents(category))
-
-
 def expert_limit(task: Task) -> str | None:
     """Why the scripted expert (``sim/expert.py``) cannot solve ``task``, or None."""
     for atom in task.goal:
         if atom.predicate in ("On", "In"):
             obj = task.entity(atom.args[0])
-            width = jaw_width(categories.OBJECTS[obj.category])
-            if width > 2 * scene_lib.FINGER_MAX - GRASP_CLEARANCE:
+            width = expert_lib.grasp_span(categories.OBJECTS[obj.category])
+            if width > expert_lib.MAX_GRASP_SPAN:
                 return (f"{obj.name}: {width * 100:.0f} cm wide, the expert's centred top-down grasp spans at most "
-                        f"{(2 * scene_lib.FINGER_MAX - GRASP_CLEARANCE) * 100:.0f} cm")
+                        f"{expert_lib.MAX_GRASP_SPAN * 100:.0f} cm")
     return None
 
 

@@ -203,6 +203,8 @@ def _check_overlaps(task: Task) -> None:
     for i in range(len(ents)):
         for j in range(i + 1, len(ents)):
             a, b = ents[i], ents[j]
+            if categories.is_area(a.category) or categories.is_area(b.category):
+                continue  # an area is a box on the table, not a body: objects may start inside it
             ra = categories.lookup(a.category).footprint_radius
             rb = categories.lookup(b.category).footprint_radius
             gap = region_distance(a, b)
