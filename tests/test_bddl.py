@@ -374,7 +374,8 @@ def test_expert_puts_two_objects_in_one_basket_in_mjx():
     ("libero90", STACK_IN_TRAY[:-5], ("akita_black_bowl_2", "akita_black_bowl_1")),
 ])
 def test_expert_solves_new_libero_goals_in_mjx(suite, name, moved):
-    """Region goals and stacks end to end in MJX, one world each (~30-45 s each on CPU)."""
+    """Region goals and stacks end to end in MJX, one world each (one MJX compile each: 244-314 s on a
+    2-core CPU shared with two other MJX jobs; the scene runs of libero_expert.py took 61-114 s)."""
     from sva_jax.sim import env as env_lib
     from sva_jax.sim import expert as expert_lib
     from sva_jax.sim import predicates, rollout
