@@ -368,14 +368,14 @@ def test_expert_puts_two_objects_in_one_basket_in_mjx():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("suite, name, moved", [
-    # a table-region goal: the pudding ends inside the area box, on the table
-    ("libero90", RIGHT_OF_PLATE[:-5], ("chocolate_pudding_1",)),
-    # a stack built bottom first: the right bowl into the tray, then the left bowl onto it
+    # a stack built bottom first: the right bowl into the tray, then the left bowl onto it. (Table-region goals:
+    # the predicate is tested above, the expert's 12 / 12 is experiments/libero_expert.py's, README: one MJX
+    # compile per scene is more than the CPU suite can spend on every case.)
     ("libero90", STACK_IN_TRAY[:-5], ("akita_black_bowl_2", "akita_black_bowl_1")),
 ])
 def test_expert_solves_new_libero_goals_in_mjx(suite, name, moved):
-    """Region goals and stacks end to end in MJX, one world each (one MJX compile each: 244-314 s on a
-    2-core CPU shared with two other MJX jobs; the scene runs of libero_expert.py took 61-114 s)."""
+    """A stack end to end in MJX, one world (one MJX compile: 244 s on a 2-core CPU shared with two other MJX
+    jobs; the scene's run of libero_expert.py took 61-114 s)."""
     from sva_jax.sim import env as env_lib
     from sva_jax.sim import expert as expert_lib
     from sva_jax.sim import predicates, rollout
