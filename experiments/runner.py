@@ -7,7 +7,9 @@ made from the training config itself, so two experiments that need the same
 model (SVA with spatial alignment and actionless video is in all three)
 train it once. Training resumes and evaluation is skipped where its
 ``metrics.json`` is newer than the checkpoint, so a cut-short run continues
-where it stopped. The table is rewritten after every variant.
+where it stopped. The table (``.md``), its JSON and the bar chart of every
+metric (``.png``, :mod:`experiments.plots`) are rewritten after every
+variant; the grid of one rollout per variant (``_rollouts.png``) at the end.
 
 Generalization follows the paper: a set of *unseen* tasks (LIBERO-90's role)
 gives no actions to any model; SVA / UVA see their videos (actionless), and
@@ -18,13 +20,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
-from typing import Callable, Literal
+from typing import Any, Callable, Literal, Sequence
+
+import numpy as np
 
 from sva_jax import config as config_lib
 from sva_jax import io as atomic_io
 from sva_jax.config import TrainConfig
+from sva_jax.data import traces as trace_files
+from sva_jax.eval import episodes as episodes_lib
 from sva_jax.eval.config import EvalConfig
 from sva_jax.logging import McapLogger
 from sva_jax.suite import SUITES, task_names
@@ -51,6 +58,9 @@ class Experiment:
     name: str
     question: str  # what the paper's figure asks
     variants: tuple[Variant, ...]
+    # --traces sets every variant is evaluated on; the first fills the row, the others (e.g. "human")
+    # are nested in it under their trace-set name
+    trace_sets: tuple[str, ...] = ("held_out",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,49 +104,184 @@ def _evaluated(metrics_path: str, run_dir: str, stages: tuple[str, ...]) -> bool
     return os.path.getmtime(metrics_path) >= max(os.path.getmtime(p) for p in done)
 
 
-def row(variant: Variant, key: str, metrics_doc: dict) -> dict:
-    """One table row from an evaluation's metrics.json."""
+def bootstrap_ci(values: Sequence[float], confidence: float = 0.95, resamples: int = 2000,
+                 seed: int = 0) -> tuple[float, float] | None:
+    """Percentile-bootstrap interval of the mean of the finite ``values`` (None for fewer than two)."""
+    x = np.asarray([v for v in values if v is not None and math.isfinite(v)], np.float64)
+    if len(x) < 2:
+        return None
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, len(x), size=(resamples, len(x)))].mean(axis=1)
+    tail = 50.0 * (1.0 - confidence)
+    low, high = np.percentile(means, [tail, 100.0 - tail])
+    return float(low), float(high)
+
+
+def closed_loop(metrics_doc: dict, video_dir: str) -> dict:
+    """Success (Wilson interval, from metrics.json), trace error (bootstrap interval over episodes), device
+    and the first rollout video (a path under ``video_dir``) of one evaluation."""
+    m = metrics_doc["metrics"]
+    s = m["success"]["overall"]
+    ci = bootstrap_ci([e.get("trace_error") for e in metrics_doc.get("episodes") or ()])
+    videos = metrics_doc.get("videos") or []
+    return {
+        "episodes": m["episodes"], "success": s["rate"], "success_ci": [s["ci_low"], s["ci_high"]],
+        "successes": s["successes"], "trace_error_px": m["trace_error"],
+        "trace_error_ci": None if ci is None else list(ci),
+        "device": (metrics_doc.get("header") or {}).get("device"),
+        "video": os.path.join(video_dir, "videos", videos[0]) if videos else None,
+    }
+
+
+def row(variant: Variant, key: str, metrics_doc: dict, trace_set: str = "held_out") -> dict:
+    """One table row from an evaluation's metrics.json (``key``: the run folder, under the table's folder)."""
     m = metrics_doc["metrics"]
     ol = m.get("open_loop") or {}
     fvd = ol.get("fvd") or {}
-    s = m["success"]["overall"]
     return {
-        "variant": variant.name, "run": key, "episodes": m["episodes"],
-        "success": s["rate"], "success_ci": [s["ci_low"], s["ci_high"]], "successes": s["successes"],
-        "trace_error_px": m["trace_error"], "action_mse": ol.get("action_mse"), "psnr_db": ol.get("psnr_db"),
+        "variant": variant.name, "run": key,
+        **closed_loop(metrics_doc, os.path.join(key, "eval", episodes_lib.trace_set_name(trace_set))),
+        "action_mse": ol.get("action_mse"), "psnr_db": ol.get("psnr_db"),
         "ssim": ol.get("ssim"), "fvd_metric": fvd.get("metric"), "fvd": fvd.get("value"),
         "rollout_s": metrics_doc.get("timing", {}).get("run_s"),
     }
 
 
-def format_table(experiment: Experiment, rows: list[dict], header: dict) -> str:
-    def num(x, fmt):
-        return "n/a" if x is None else format(x, fmt)
+def _num(x, fmt: str) -> str:
+    return "n/a" if x is None else format(x, fmt)
 
+
+def _success_cell(r: dict) -> str:
+    lo, hi = r["success_ci"]
+    return f"{r['successes']}/{r['episodes']} ({r['success'] * 100:.0f} %) [{lo:.2f}, {hi:.2f}]"
+
+
+def _trace_cell(r: dict) -> str:
+    ci = r.get("trace_error_ci")
+    return _num(r["trace_error_px"], ".2f") + ("" if ci is None else f" [{ci[0]:.2f}, {ci[1]:.2f}]")
+
+
+def extra_trace_sets(experiment: Experiment) -> tuple[str, ...]:
+    """The trace sets nested in each row (every one but the first), by their output-folder name."""
+    return tuple(episodes_lib.trace_set_name(t) for t in experiment.trace_sets[1:])
+
+
+def format_table(experiment: Experiment, rows: list[dict], header: dict) -> str:
     lines = [f"# {experiment.name}: {experiment.question}", ""]
     lines += [f"- {k}: {v}" for k, v in header.items()]
-    lines += ["", "| variant | success (95 % CI) | trace error (px) | action MSE | PSNR (dB) | FVD |",
+    lines += ["", "| variant | success (95 % CI) | trace error (px, 95 % CI) | action MSE | PSNR (dB) | FVD |",
               "| --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         if "skipped" in r:
             lines.append(f"| {r['variant']} | skipped: {r['skipped']} | | | | |")
             continue
-        lo, hi = r["success_ci"]
         fvd = "n/a" if r["fvd"] is None else f"{r['fvd']:.3f} ({r['fvd_metric']})"
-        lines.append(f"| {r['variant']} | {r['successes']}/{r['episodes']} ({r['success'] * 100:.0f} %) "
-                     f"[{lo:.2f}, {hi:.2f}] | {r['trace_error_px']:.2f} | {num(r['action_mse'], '.4f')} | "
-                     f"{num(r['psnr_db'], '.2f')} | {fvd} |")
-    lines += ["", "Variants:", ""] + [f"- {v.name}: {v.description}" for v in experiment.variants] + [""]
+        lines.append(f"| {r['variant']} | {_success_cell(r)} | {_trace_cell(r)} | {_num(r['action_mse'], '.4f')} | "
+                     f"{_num(r['psnr_db'], '.2f')} | {fvd} |")
+    for name in extra_trace_sets(experiment):
+        lines += ["", f"## --traces {name}", "", "| variant | success (95 % CI) | trace error (px, 95 % CI) |",
+                  "| --- | --- | --- |"]
+        for r in rows:
+            sub = r.get(name) or {"skipped": r.get("skipped", "not evaluated")}
+            cells = f"skipped: {sub['skipped']} |" if "skipped" in sub else f"{_success_cell(sub)} | {_trace_cell(sub)}"
+            lines.append(f"| {r['variant']} | {cells} |")
+    lines += ["", f"Plots: {experiment.name}.png (bars with 95 % intervals), {experiment.name}_rollouts.png "
+              "(one rollout per variant, trace in red, executed path in cyan).",
+              "", "Variants:", ""] + [f"- {v.name}: {v.description}" for v in experiment.variants] + [""]
     return "\n".join(lines)
+
+
+class ResultsError(ValueError):
+    """A results file that is missing or not in the runner's format; the message is ``FILE: FIELD: problem``."""
+
+
+_NUMBER = (int, float)
+_CLOSED_LOOP_FIELDS = {"episodes": int, "successes": int, "success": _NUMBER, "trace_error_px": _NUMBER}
+_OPTIONAL_FIELDS = {"action_mse": _NUMBER, "psnr_db": _NUMBER, "fvd": _NUMBER}
+
+
+def _check_interval(value: Any, where: str) -> None:
+    ok = (isinstance(value, list) and len(value) == 2
+          and all(isinstance(v, _NUMBER) and not isinstance(v, bool) for v in value))
+    if not ok:
+        raise ResultsError(f"{where}: expected [low, high], got {value!r}")
+
+
+def _check_closed_loop(r: dict, where: str, optional: dict) -> None:
+    for name, kind in {**_CLOSED_LOOP_FIELDS, **optional}.items():
+        if name not in r:
+            if name in optional:
+                continue
+            raise ResultsError(f"{where}.{name}: missing")
+        value = r[name]
+        if value is None and (name in optional or name == "trace_error_px"):  # not measured / not finite
+            continue
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise ResultsError(f"{where}.{name}: not a number: {value!r}")
+    _check_interval(r.get("success_ci"), f"{where}.success_ci")
+    if r.get("trace_error_ci") is not None:
+        _check_interval(r["trace_error_ci"], f"{where}.trace_error_ci")
+
+
+def load_table(path: str) -> dict:
+    """Read and check an ``{experiment}.json`` that :func:`run` wrote (ResultsError names the file and field).
+
+    Files written before the document named its experiment take it from the file name.
+    """
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+    except FileNotFoundError:
+        raise ResultsError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ResultsError(f"{path}: not a JSON file ({err})") from None
+    if not isinstance(doc, dict):
+        raise ResultsError(f"{path}: expected an object with 'rows', got {type(doc).__name__}")
+    doc = {"experiment": os.path.splitext(os.path.basename(path))[0], "trace_sets": ["held_out"], **doc}
+    if not isinstance(doc["experiment"], str):
+        raise ResultsError(f"{path}: experiment: not a name: {doc['experiment']!r}")
+    if not isinstance(doc.get("rows"), list):
+        raise ResultsError(f"{path}: rows: " + ("missing" if "rows" not in doc else "not a list"))
+    if not isinstance(doc.get("header", {}), dict):
+        raise ResultsError(f"{path}: header: not an object")
+    nested = doc["trace_sets"][1:] if isinstance(doc["trace_sets"], list) else None
+    if nested is None or not all(isinstance(t, str) for t in nested):
+        raise ResultsError(f"{path}: trace_sets: not a list of names: {doc['trace_sets']!r}")
+    for i, r in enumerate(doc["rows"]):
+        where = f"{path}: rows[{i}]"
+        if not isinstance(r, dict) or not isinstance(r.get("variant"), str):
+            raise ResultsError(f"{where}.variant: missing")
+        if "skipped" in r:
+            continue
+        _check_closed_loop(r, where, _OPTIONAL_FIELDS)
+        for name in nested:
+            sub = r.get(name)
+            if not isinstance(sub, dict):
+                raise ResultsError(f"{where}.{name}: missing")
+            if "skipped" not in sub:
+                _check_closed_loop(sub, f"{where}.{name}", {})
+    return doc
 
 
 def _write(path: str, text: str) -> None:
     atomic_io.write_text(path, text)
 
 
-def _save_table(root: str, experiment: Experiment, header: dict, rows: list[dict]) -> None:
-    _write(os.path.join(root, f"{experiment.name}.json"), json.dumps({"header": header, "rows": rows}, indent=2))
+def table_doc(experiment: Experiment, header: dict, rows: list[dict]) -> dict:
+    """The ``{experiment}.json`` document (what :mod:`experiments.plots` and :mod:`experiments.verdict` read)."""
+    return {"experiment": experiment.name, "question": experiment.question,
+            "trace_sets": [episodes_lib.trace_set_name(t) for t in experiment.trace_sets],
+            "header": header, "rows": rows}
+
+
+def _save_table(root: str, experiment: Experiment, header: dict, rows: list[dict], rollouts: bool) -> None:
+    """The table as JSON, markdown and bar chart; with ``rollouts`` also the grid of rollout frames."""
+    from experiments import plots  # matplotlib is imported only when a table is written
+
+    doc = table_doc(experiment, header, rows)
+    _write(os.path.join(root, f"{experiment.name}.json"), json.dumps(doc, indent=2))
     _write(os.path.join(root, f"{experiment.name}.md"), format_table(experiment, rows, header))
+    plots.write_plots(doc, root, rollouts=rollouts)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,6 +290,7 @@ class Plan:
     unseen: tuple[str, ...]
     root: str
     header: dict
+    unavailable: dict  # trace set -> why it cannot be evaluated here (e.g. no built-in human traces)
 
 
 def prepare(cfg: ExperimentConfig, experiment: Experiment) -> Plan:
@@ -170,7 +316,28 @@ def prepare(cfg: ExperimentConfig, experiment: Experiment) -> Plan:
             raise ValueError(f"--extra-video: {path}: no such file")
     header = {"preset": cfg.preset, "suite": suite, "unseen tasks (no actions; evaluated)": ", ".join(unseen),
               "traces per task": cfg.traces_per_task or 5, "seeds per trace": cfg.eval_seeds}
-    return Plan(base, unseen, os.path.join(cfg.out, f"{cfg.preset}-{suite}"), header)
+    unavailable = {}
+    for traces in experiment.trace_sets[1:]:
+        reason = _unavailable(traces, suite, unseen)
+        if reason:
+            unavailable[traces] = reason
+        header[f"--traces {traces}"] = reason or _TRACE_SET_NOTES.get(traces, traces)
+    return Plan(base, unseen, os.path.join(cfg.out, f"{cfg.preset}-{suite}"), header, unavailable)
+
+
+_TRACE_SET_NOTES = {"human": "the suite's built-in hand-drawn sketches of the unseen tasks, one rollout each"}
+
+
+def _unavailable(traces: str, suite: str, unseen: tuple[str, ...]) -> str | None:
+    """Why ``--traces human`` cannot run on the unseen tasks of ``suite`` (None when it can)."""
+    if traces != "human":
+        return None
+    try:
+        path = episodes_lib.human_traces_path(suite)
+    except episodes_lib.EvalInputError as err:
+        return str(err)
+    drawn = {record.task for record in trace_files.read_trace_file(path).traces}
+    return None if drawn & set(unseen) else f"{path}: no human traces of the unseen tasks {list(unseen)}"
 
 
 def run(cfg: ExperimentConfig, experiment: Experiment, train_fn: Callable | None = None,
@@ -204,17 +371,27 @@ def run(cfg: ExperimentConfig, experiment: Experiment, train_fn: Callable | None
             result = train_fn(tcfg)
             if isinstance(result, dict) and result.get("stopped_early"):
                 raise SystemExit(f"{variant.name}: training stopped early ({result['stopped_early']}); rerun to resume")
-        metrics_path = os.path.join(run_dir, "eval", "held_out", "metrics.json")
-        if not _evaluated(metrics_path, run_dir, tcfg.stages):
-            eval_fn(EvalConfig(traces="held_out", run_dir=run_dir, tasks=plan.unseen, seeds=cfg.eval_seeds,
-                               traces_per_task=cfg.traces_per_task, seed=cfg.seed, progress=cfg.progress))
-        with open(metrics_path) as f:
-            rows.append(row(variant, key, json.load(f)))
+        docs = {}
+        for traces in experiment.trace_sets:
+            if traces in plan.unavailable:
+                continue
+            metrics_path = os.path.join(run_dir, "eval", episodes_lib.trace_set_name(traces), "metrics.json")
+            if not _evaluated(metrics_path, run_dir, tcfg.stages):
+                eval_fn(EvalConfig(traces=traces, run_dir=run_dir, tasks=plan.unseen, seeds=cfg.eval_seeds,
+                                   traces_per_task=cfg.traces_per_task, seed=cfg.seed, progress=cfg.progress))
+            with open(metrics_path) as f:
+                docs[traces] = json.load(f)
+        primary, *extra = experiment.trace_sets
+        rows.append(row(variant, key, docs[primary], primary))
+        for traces in extra:
+            name = episodes_lib.trace_set_name(traces)
+            rows[-1][name] = ({"skipped": plan.unavailable[traces]} if traces in plan.unavailable else
+                              closed_loop(docs[traces], os.path.join(key, "eval", name)))
         r = rows[-1]
         print(f"[{experiment.name}] {variant.name}: success {r['successes']}/{r['episodes']}, "
-              f"trace error {r['trace_error_px']:.2f} px", flush=True)
-        _save_table(root, experiment, header, rows)  # after every variant: a cut-short run keeps its rows
-    _save_table(root, experiment, header, rows)
+              f"trace error {_num(r['trace_error_px'], '.2f')} px", flush=True)
+        _save_table(root, experiment, header, rows, rollouts=False)  # after every variant: a cut-short run keeps its rows
+    _save_table(root, experiment, header, rows, rollouts=True)
     print(format_table(experiment, rows, header))
     with McapLogger(os.path.join(root, f"{experiment.name}.mcap")) as log:
         log.add_metadata("experiment", {"name": experiment.name, "question": experiment.question,

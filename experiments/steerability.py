@@ -2,6 +2,9 @@
 
 No model gets actions of the unseen tasks; SVA and UVA see their videos
 (actionless), the diffusion policies train on robot data only, as in the paper.
+Every model is evaluated on the unseen tasks' held-out demo traces and, as in
+Fig. 4's bottom rows, on the suite's built-in hand-drawn sketches
+(``--traces human``; the row says so where a suite has none).
 """
 
 import dataclasses
@@ -27,4 +30,5 @@ EXPERIMENT = Experiment(
         Variant("dp_tr", "DP-Tr: Diffusion Policy with the trace image as an extra input, robot data only",
                 _model("dp_tr")),
     ),
+    trace_sets=("held_out", "human"),
 )

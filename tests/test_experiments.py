@@ -1,21 +1,49 @@
-"""The experiment runner with stand-in training and evaluation: variants, shared runs, resume, tables, MCAP."""
+"""The experiment runner with stand-in training and evaluation: variants, shared runs, resume, tables, plots, MCAP."""
 
 import dataclasses
 import json
 import os
 
+import numpy as np
 import pytest
 
+from experiments import plots
 from experiments import run as run_cli
 from experiments.runner import UNSEEN_TASKS, ExperimentConfig, run
+from sva_jax.eval import episodes as episodes_lib
+from sva_jax.eval import outputs
+from sva_jax.eval.harness import EpisodeResult, EvalResults
+from sva_jax.eval.metrics import summarize
 from sva_jax.logging import read_mcap
 from sva_jax.train import checkpoint, programs
 
 UNSEEN = UNSEEN_TASKS["tiny"]
+HELD_OUT_SUCCESSES = {"sva": 3, "uva": 1, "dp": 0, "dp_tr": 2}  # of 5 traces x seeds per unseen task
+HUMAN_SUCCESSES = {"sva": 6, "uva": 2, "dp": 1, "dp_tr": 1}  # of the 3 built-in sketches per unseen task
+
+
+def fake_results(model: str, tasks, per_task: int, successes: int, trace_error: float, open_loop=None,
+                 hw=(16, 16)) -> EvalResults:
+    """What the evaluator returns for ``per_task`` episodes of each task: the first ``successes`` succeed,
+    trace errors spread around ``trace_error``; one rollout's frames (a path moving along a V trace)."""
+    trace = np.array([[2.0, 2.0], [8.0, 12.0], [14.0, 4.0]], np.float32)
+    path = np.linspace([2.0, 2.0], [8.0, 11.0], 8).astype(np.float32)
+    eps = []
+    for i in range(len(tasks) * per_task):
+        err = trace_error * (1.0 + 0.1 * (i % 3 - 1))
+        eps.append(EpisodeResult(i, tasks[i // per_task], f"t{i}", 0, 0, i < successes, 7, 120, err, err, err,
+                                 path, trace))
+    metrics = summarize(eps)
+    if open_loop is not None:
+        metrics["open_loop"] = open_loop
+    frames = {0: np.full((8, *hw, 3), 90, np.uint8)}
+    timing = {"worlds": len(eps), "control_steps": 7, "run_s": 1.0, "compile_s": 0.5, "episodes_per_s": 1.0}
+    return EvalResults(model, "tiny", hw, 0.1, eps, frames, metrics, timing)
 
 
 class StandIns:
-    """Records what the runner asks for; writes what real training / evaluation would leave behind."""
+    """Records what the runner asks for; writes what real training / evaluation would leave behind
+    (evaluation: ``sva_jax.eval.outputs.write_outputs`` of stand-in results)."""
 
     def __init__(self):
         self.trained, self.evaluated = [], []
@@ -33,19 +61,18 @@ class StandIns:
     def eval(self, ecfg):
         self.evaluated.append(ecfg)
         cfg = checkpoint.load_config(ecfg.run_dir)
-        successes = {"sva": 3, "uva": 1, "dp": 0, "dp_tr": 2}[cfg.model]
-        n = len(ecfg.tasks) * 5 * ecfg.seeds
-        out = os.path.join(ecfg.run_dir, "eval", "held_out")
-        os.makedirs(out, exist_ok=True)
-        doc = {"metrics": {
-            "episodes": n, "trace_error": 4.0 + successes,
-            "success": {"overall": {"rate": successes / n, "ci_low": 0.0, "ci_high": 0.5, "successes": successes}},
-            "open_loop": {"action_mse": 0.1, "psnr_db": 20.0, "ssim": 0.5,
-                          "fvd": {"metric": "FVD-VAE",
-                                  "value": 1.5 if cfg.family.run_name(cfg) == "sva-channel" else 2.5}}},
-            "timing": {"run_s": 1.0}}
-        with open(os.path.join(out, "metrics.json"), "w") as f:
-            json.dump(doc, f)
+        name = episodes_lib.trace_set_name(ecfg.traces)
+        if ecfg.traces == "human":
+            results = fake_results(cfg.model, ecfg.tasks, 3, HUMAN_SUCCESSES[cfg.model],
+                                   1.0 if cfg.model == "sva" else 5.0)
+        else:
+            fvd = 1.5 if cfg.family.run_name(cfg) == "sva-channel" else 2.5
+            open_loop = {"windows": 8, "action_mse": 0.1, "psnr_db": 20.0, "ssim": 0.5,
+                         "fvd": {"metric": "FVD-VAE", "value": fvd, "num_real": 8, "num_generated": 8}}
+            results = fake_results(cfg.model, ecfg.tasks, 5 * ecfg.seeds, HELD_OUT_SUCCESSES[cfg.model],
+                                   4.0 + HELD_OUT_SUCCESSES[cfg.model], open_loop)
+        header = {"policy": cfg.model, "trace_set": name, "device": "cpu"}
+        outputs.write_outputs(results, os.path.join(ecfg.run_dir, "eval", name), header, {}, video_size=32)
 
 
 def _base_name(path):
@@ -64,20 +91,48 @@ def test_steerability_trains_every_baseline_without_unseen_actions(cfg):
     for c, files in fake.trained:
         assert set(c.data.actionless_tasks) == set(UNSEEN)
         assert not {_base_name(p) for p in files.robot} & set(UNSEEN)  # no model gets actions of unseen tasks
-    assert all(tuple(e.tasks) == UNSEEN and e.traces == "held_out" for e in fake.evaluated)
+    assert all(tuple(e.tasks) == UNSEEN for e in fake.evaluated)
+    assert [e.traces for e in fake.evaluated] == ["held_out", "human"] * 4  # held-out demos and hand-drawn sketches
     assert [r["variant"] for r in rows] == ["sva", "uva", "dp", "dp_tr"]
     assert rows[0]["successes"] == 3 and rows[2]["successes"] == 0 and rows[0]["episodes"] == len(UNSEEN) * 15
+    human = rows[0]["human"]
+    assert (human["successes"], human["episodes"]) == (6, 9) and human["device"] == "cpu"
+    lo, hi = human["trace_error_ci"]  # bootstrap over the episodes' trace errors (0.9, 1.0, 1.1 px)
+    assert 0.9 <= lo < human["trace_error_px"] < hi <= 1.1
+    assert rows[0]["video"] == os.path.join(rows[0]["run"], "eval", "held_out", "videos",
+                                            "000_put_the_cube_in_the_basket_success.mp4")
 
     root = os.path.join(cfg.out, "tiny-tiny")
     table = open(os.path.join(root, "steerability.md")).read()
     assert "| sva | 3/45 (7 %)" in table and "| dp_tr | 2/45" in table and "FVD-VAE" in table
-    assert json.load(open(os.path.join(root, "steerability.json")))["rows"] == rows
+    assert "## --traces human" in table and "| sva | 6/9 (67 %)" in table
+    doc = json.load(open(os.path.join(root, "steerability.json")))
+    assert doc["rows"] == rows and doc["experiment"] == "steerability" and doc["trace_sets"] == ["held_out", "human"]
     messages = [m for t, _, m in read_mcap(os.path.join(root, "steerability.mcap")) if t == "/experiment/steerability"]
     assert [m["variant"] for m in messages] == ["sva", "uva", "dp", "dp_tr"]
+    for png in ("steerability.png", "steerability_rollouts.png"):
+        assert os.path.getsize(os.path.join(root, png)) > 10_000
+    entries = plots.rollout_entries(doc, root)  # one rollout per variant and trace set
+    assert [label.split("\n")[0] for label, _ in entries] == [f"{v}, {t} traces" for v in ("sva", "uva", "dp", "dp_tr")
+                                                               for t in ("held_out", "human")]
 
     again = StandIns()  # a rerun finds every run trained and evaluated
     assert run(cfg, run_cli.EXPERIMENTS["steerability"], again.train, again.eval) == rows
     assert again.trained == [] and again.evaluated == []
+
+
+def test_human_traces_are_skipped_where_the_suite_has_none(cfg, monkeypatch):
+    """A suite without built-in sketches: the held-out evaluation runs, the human row says why it is empty."""
+    def no_sketches(suite):
+        raise episodes_lib.EvalInputError(f"--traces human: no built-in human traces for suite {suite!r}")
+
+    monkeypatch.setattr(episodes_lib, "human_traces_path", no_sketches)
+    fake = StandIns()
+    rows = run(dataclasses.replace(cfg, variants=("sva",)), run_cli.EXPERIMENTS["steerability"], fake.train, fake.eval)
+    assert [e.traces for e in fake.evaluated] == ["held_out"]
+    assert "no built-in human traces" in rows[0]["human"]["skipped"]
+    table = open(os.path.join(cfg.out, "tiny-tiny", "steerability.md")).read()
+    assert "| sva | skipped: --traces human: no built-in human traces" in table
 
 
 def test_experiments_share_identical_runs_and_change_only_their_factor(cfg):
