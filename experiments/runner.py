@@ -185,9 +185,9 @@ def format_table(experiment: Experiment, rows: list[dict], header: dict) -> str:
             sub = r.get(name) or {"skipped": r.get("skipped", "not evaluated")}
             cells = f"skipped: {sub['skipped']} |" if "skipped" in sub else f"{_success_cell(sub)} | {_trace_cell(sub)}"
             lines.append(f"| {r['variant']} | {cells} |")
-    lines += ["", f"Plots: {experiment.name}.png (bars with 95 % intervals), {experiment.name}_rollouts.png "
-              "(one rollout per variant, trace in red, executed path in cyan).",
-              "", "Variants:", ""] + [f"- {v.name}: {v.description}" for v in experiment.variants] + [""]
+    plots = (f"Plots: {experiment.name}.png (bars with 95 % intervals), {experiment.name}_rollouts.png "
+             "(one rollout per variant, trace in red, executed path in cyan).")
+    lines += ["", plots, "", "Variants:", ""] + [f"- {v.name}: {v.description}" for v in experiment.variants] + [""]
     return "\n".join(lines)
 
 
@@ -390,7 +390,7 @@ def run(cfg: ExperimentConfig, experiment: Experiment, train_fn: Callable | None
         r = rows[-1]
         print(f"[{experiment.name}] {variant.name}: success {r['successes']}/{r['episodes']}, "
               f"trace error {_num(r['trace_error_px'], '.2f')} px", flush=True)
-        _save_table(root, experiment, header, rows, rollouts=False)  # after every variant: a cut-short run keeps its rows
+        _save_table(root, experiment, header, rows, rollouts=False)  # every variant: a cut-short run keeps its rows
     _save_table(root, experiment, header, rows, rollouts=True)
     print(format_table(experiment, rows, header))
     with McapLogger(os.path.join(root, f"{experiment.name}.mcap")) as log:
