@@ -30,7 +30,7 @@ import tyro
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from experiments.runner import ResultsError, load_table
+from experiments.tables import ResultsError, load_table
 from sva_jax import cli
 from sva_jax import io as atomic_io
 

@@ -18,7 +18,7 @@ from typing import Literal, Mapping, Sequence
 
 import tyro
 
-from experiments.runner import ResultsError, load_table
+from experiments.tables import ResultsError, load_table
 from sva_jax import cli
 
 EXPERIMENT_NAMES = ("steerability", "actionless", "trace_encoding")

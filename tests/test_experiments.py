@@ -79,14 +79,37 @@ def _base_name(path):
     return os.path.basename(path).removesuffix("_demo.hdf5")
 
 
+class PlotCalls(list):
+    draw_at_end = False  # draw the final call (chart and rollout grid) for real
+
+
+@pytest.fixture()
+def plot_calls(monkeypatch):
+    """Records what the runner asks experiments.plots to draw (experiment, rows, with the rollout grid?);
+    draws nothing but, with ``draw_at_end``, the final chart and grid (charts cost a second each on 2 cores)."""
+    calls = PlotCalls()
+    draw = plots.write_plots
+
+    def record(doc, root, out=None, rollouts=True):
+        calls.append((doc["experiment"], [r["variant"] for r in doc["rows"]], rollouts))
+        return draw(doc, root, out, rollouts) if calls.draw_at_end and rollouts else {}
+
+    monkeypatch.setattr(plots, "write_plots", record)
+    return calls
+
+
 @pytest.fixture()
 def cfg(tmp_path):
     return ExperimentConfig(preset="tiny", out=str(tmp_path / "exp"), progress=False)
 
 
-def test_steerability_trains_every_baseline_without_unseen_actions(cfg):
+def test_steerability_trains_every_baseline_without_unseen_actions(cfg, plot_calls):
     fake = StandIns()
+    plot_calls.draw_at_end = True
     rows = run(cfg, run_cli.EXPERIMENTS["steerability"], fake.train, fake.eval)
+    variants = ["sva", "uva", "dp", "dp_tr"]  # the chart with every table, the rollout grid at the end
+    expected_plots = [("steerability", variants[:i], False) for i in range(1, 5)] + [("steerability", variants, True)]
+    assert plot_calls == expected_plots
     assert [c.model for c, _ in fake.trained] == ["sva", "uva", "dp", "dp_tr"]
     for c, files in fake.trained:
         assert set(c.data.actionless_tasks) == set(UNSEEN)
@@ -116,12 +139,14 @@ def test_steerability_trains_every_baseline_without_unseen_actions(cfg):
     assert [label.split("\n")[0] for label, _ in entries] == [f"{v}, {t} traces" for v in ("sva", "uva", "dp", "dp_tr")
                                                                for t in ("held_out", "human")]
 
+    plot_calls.clear()
+    plot_calls.draw_at_end = False
     again = StandIns()  # a rerun finds every run trained and evaluated
     assert run(cfg, run_cli.EXPERIMENTS["steerability"], again.train, again.eval) == rows
-    assert again.trained == [] and again.evaluated == []
+    assert again.trained == [] and again.evaluated == [] and plot_calls == expected_plots
 
 
-def test_human_traces_are_skipped_where_the_suite_has_none(cfg, monkeypatch):
+def test_human_traces_are_skipped_where_the_suite_has_none(cfg, monkeypatch, plot_calls):
     """A suite without built-in sketches: the held-out evaluation runs, the human row says why it is empty."""
     def no_sketches(suite):
         raise episodes_lib.EvalInputError(f"--traces human: no built-in human traces for suite {suite!r}")
@@ -135,7 +160,7 @@ def test_human_traces_are_skipped_where_the_suite_has_none(cfg, monkeypatch):
     assert "| sva | skipped: --traces human: no built-in human traces" in table
 
 
-def test_experiments_share_identical_runs_and_change_only_their_factor(cfg):
+def test_experiments_share_identical_runs_and_change_only_their_factor(cfg, plot_calls):
     fake = StandIns()
     run(dataclasses.replace(cfg, variants=("sva",)), run_cli.EXPERIMENTS["steerability"], fake.train, fake.eval)
     fake.trained.clear()
@@ -151,6 +176,7 @@ def test_experiments_share_identical_runs_and_change_only_their_factor(cfg):
     assert set(robot_only.data.exclude_tasks) == set(UNSEEN) and robot_only.data.actionless_tasks == ()
     assert not {_base_name(p) for p in files.all} & set(UNSEEN)  # nothing of the unseen tasks at all
     assert rows[2] == {"variant": "with_extra_video", "skipped": rows[2]["skipped"]} and "--extra-video" in rows[2]["skipped"]
+    assert plot_calls[-1] == ("actionless", ["robot_videos_only", "with_actionless", "with_extra_video"], True)
 
 
 def test_bad_requests_exit_2_before_any_work(cfg, tmp_path, capsys):

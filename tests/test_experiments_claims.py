@@ -2,6 +2,8 @@
 
 import json
 import os
+import subprocess
+import sys
 
 import pytest
 from matplotlib.container import BarContainer, ErrorbarContainer
@@ -126,6 +128,14 @@ def test_verdict_table_and_cli(results, tmp_path, capsys):
             verdict.main(argv)
         err = capsys.readouterr().err
         assert exit_info.value.code == 2 and err.splitlines() == [message]
+
+
+def test_plotting_and_judging_import_no_simulator():
+    """Their stdout is the product (a markdown table): nothing the simulator prints at import may reach it."""
+    code = "import sys, experiments.plots, experiments.verdict; print(sorted({'mujoco', 'jax'} & set(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert out.stdout == "[]\n"
 
 
 def test_bar_chart_has_a_bar_per_measured_variant(results, tmp_path, capsys):
