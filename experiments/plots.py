@@ -56,7 +56,6 @@ class Bar:
 @dataclasses.dataclass(frozen=True)
 class Panel:
     title: str
-    ylabel: str
     bars: tuple[Bar, ...]
     unit_range: bool = False  # a rate: the axis spans [0, 1]
 
@@ -94,7 +93,7 @@ def panels(doc: dict) -> tuple[Panel, ...]:
         bars = tuple(b for b in (_bar(r, metric) for r in doc["rows"] if "skipped" not in r) if b is not None)
         if bars:
             note = "" if metric.interval else " (no interval)"
-            out.append(Panel(metric.label + note, metric.label, bars, unit_range=metric.field == "success"))
+            out.append(Panel(metric.label + note, bars, unit_range=metric.field == "success"))
     return tuple(out)
 
 
@@ -137,7 +136,9 @@ def bar_figure(doc: dict) -> tuple[Figure, tuple[Panel, ...]]:
         if p.unit_range:
             ax.set_ylim(0.0, 1.08)
         else:
-            ax.set_ylim(0.0, max([b.interval[1] if b.interval else b.value for b in p.bars] + [1e-9]) * 1.18)
+            low = min([0.0] + [b.interval[0] if b.interval else b.value for b in p.bars])
+            high = max([b.interval[1] if b.interval else b.value for b in p.bars])
+            ax.set_ylim(low * 1.18, high * 1.18 if high > 0 else 1.0)
         ax.tick_params(axis="y", labelsize=8)
     if skipped:
         fig.text(0.01, 0.005, "skipped: " + ", ".join(skipped), fontsize=7)
@@ -190,7 +191,7 @@ def rollout_figure(entries: Sequence[tuple[str, str]], count: int = FRAMES_PER_R
     fig = Figure(figsize=(label_w + canvas.shape[1] * scale, canvas.shape[0] * scale + 0.1))
     FigureCanvasAgg(fig)
     ax = fig.add_axes((label_w / fig.get_figwidth(), 0.0, 1.0 - label_w / fig.get_figwidth(), 1.0))
-    ax.imshow(canvas, interpolation="nearest")
+    ax.imshow(canvas, interpolation="antialiased")  # frames are shown smaller than the 256-px videos
     ax.set_axis_off()
     for i, (label, frames, idx) in enumerate(strips):
         ax.text(-gap, i * cell_h + frames.shape[1] / 2, label, ha="right", va="center", fontsize=7)
