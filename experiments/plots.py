@@ -22,6 +22,7 @@ import io
 import math
 import os
 import sys
+import textwrap
 import warnings
 from typing import Sequence
 
@@ -104,11 +105,11 @@ def bar_figure(doc: dict) -> tuple[Figure, tuple[Panel, ...]]:
     color = {v: COLORS[i % len(COLORS)] for i, v in enumerate(variants)}
     cols = min(3, max(1, len(ps)))
     nrows = max(1, math.ceil(len(ps) / cols))
-    height = 3.4 * nrows + 0.8
+    height = 3.4 * nrows + 1.0
     fig = Figure(figsize=(4.2 * cols, height))
     FigureCanvasAgg(fig)
-    fig.subplots_adjust(left=0.07, right=0.98, bottom=1.0 / height, top=1.0 - 0.75 / height, wspace=0.3,
-                        hspace=0.6)
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=1.0 / height, top=1.0 - 1.0 / height, wspace=0.3,
+                        hspace=0.65)
     header = doc.get("header") or {}
     fig.suptitle(f"{doc['experiment']}: {doc.get('question', '')}\n"
                  f"preset {header.get('preset', '?')}, suite {header.get('suite', '?')}; error bars: 95 % intervals",
@@ -132,7 +133,7 @@ def bar_figure(doc: dict) -> tuple[Figure, tuple[Panel, ...]]:
             ax.annotate(f"{b.value:.3g}", (xi, top), textcoords="offset points", xytext=(0, 3), ha="center",
                         fontsize=7)
         ax.set_xticks(x, [b.variant for b in p.bars], rotation=20, ha="right", fontsize=8)
-        ax.set_title(p.title, fontsize=9)
+        ax.set_title(textwrap.fill(p.title, 46), fontsize=9)  # FVD names can be long (the VAE surrogate's)
         if p.unit_range:
             ax.set_ylim(0.0, 1.08)
         else:
