@@ -154,12 +154,15 @@ def rollout_entries(doc: dict, root: str) -> list[tuple[str, str]]:
         for name, src in ((first, r), *((n, r.get(n)) for n in nested)):
             video = src.get("video") if isinstance(src, dict) and "skipped" not in src else None
             if video and os.path.isfile(os.path.join(root, video)):
-                # the evaluator names a video INDEX_TASK_success|fail.mp4
-                stem = os.path.splitext(os.path.basename(video))[0]
-                task, _, outcome = stem.partition("_")[2].rpartition("_")
-                what = f"{task.replace('_', ' ')}\n{outcome}" if outcome in ("success", "fail") else stem
-                out.append((f"{r['variant']}, {name} traces\n{what}", os.path.join(root, video)))
+                out.append((f"{r['variant']}, {name} traces\n{video_label(video)}", os.path.join(root, video)))
     return out
+
+
+def video_label(path: str) -> str:
+    """"task words" and the outcome of an evaluator video (it names them INDEX_TASK_success|fail.mp4)."""
+    stem = os.path.splitext(os.path.basename(path))[0]
+    task, _, outcome = stem.partition("_")[2].rpartition("_")
+    return f"{task.replace('_', ' ')}\n{outcome}" if outcome in ("success", "fail") else stem
 
 
 def video_frames(path: str, count: int = FRAMES_PER_ROLLOUT) -> tuple[np.ndarray, np.ndarray]:
@@ -202,7 +205,7 @@ def rollout_figure(entries: Sequence[tuple[str, str]], count: int = FRAMES_PER_R
     return fig
 
 
-def _save(fig: Figure, path: str) -> str:
+def save_png(fig: Figure, path: str) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
     atomic_io.write_bytes(path, buf.getvalue())
@@ -213,10 +216,10 @@ def write_plots(doc: dict, root: str, out: str | None = None, rollouts: bool = T
     """``{experiment}.png`` and (with ``rollouts``, when any rollout video is under ``root``, the table's
     folder) ``{experiment}_rollouts.png``, written into ``out`` (default ``root``); returns kind -> path."""
     name, out = doc["experiment"], out or root
-    written = {"bars": _save(bar_figure(doc)[0], os.path.join(out, f"{name}.png"))}
+    written = {"bars": save_png(bar_figure(doc)[0], os.path.join(out, f"{name}.png"))}
     entries = rollout_entries(doc, root) if rollouts else []
     if entries:
-        written["rollouts"] = _save(rollout_figure(entries), os.path.join(out, f"{name}_rollouts.png"))
+        written["rollouts"] = save_png(rollout_figure(entries), os.path.join(out, f"{name}_rollouts.png"))
     return written
 
 

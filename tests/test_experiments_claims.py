@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from matplotlib.container import BarContainer, ErrorbarContainer
 from test_experiments import fake_results
@@ -174,3 +175,27 @@ def test_bar_chart_has_a_bar_per_measured_variant(results, tmp_path, capsys):
             plots.main([str(tmp_path / name)])
         err = capsys.readouterr().err.splitlines()
         assert exit_info.value.code == 2 and len(err) == 1 and err[0].startswith(f"error: {tmp_path / name}: {message}")
+
+
+def test_rollouts_cli_lays_out_evaluator_videos(tmp_path, capsys):
+    import imageio.v2 as imageio
+
+    from experiments import rollouts
+
+    videos = []
+    for i, outcome in enumerate(("success", "fail")):
+        path = str(tmp_path / f"00{i}_open_the_drawer_{outcome}.mp4")
+        frames = [np.full((32, 32, 3), 20 * t, np.uint8) for t in range(10)]
+        imageio.mimwrite(path, frames, format="FFMPEG", fps=10, macro_block_size=1)
+        videos.append(path)
+    assert plots.video_label(videos[1]) == "open the drawer\nfail"
+    frames, idx = plots.video_frames(videos[0], 4)
+    assert list(idx) == [0, 3, 6, 9] and frames.shape[0] == 4
+    assert frames[-1].mean() > frames[0].mean() + 100  # the last frame is the last one written, not the first
+    out = str(tmp_path / "grid.png")
+    rollouts.main([*videos, "--out", out, "--frames", "4"])
+    assert os.path.getsize(out) > 1000
+    with pytest.raises(SystemExit) as exit_info:
+        rollouts.main([str(tmp_path / "missing.mp4"), "--out", str(tmp_path / "never.png")])
+    assert exit_info.value.code == 2 and not os.path.exists(tmp_path / "never.png")
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"error: {tmp_path / 'missing.mp4'}: no such video file (videos)"
