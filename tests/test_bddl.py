@@ -321,26 +321,6 @@ def test_tiny_stays_default_and_unknown_suite_lists_known():
 
 # ---------------------------------------------------------------------- expert
 @pytest.mark.slow
-def test_expert_solves_a_libero_task_in_mjx():
-    """One LIBERO task end to end: the stove knob and a pick-and-place in one conjunction (~35 s on CPU)."""
-    from sva_jax.sim import env as env_lib
-    from sva_jax.sim import expert as expert_lib
-    from sva_jax.sim import rollout
-
-    task = next(t for t in get_suite("libero10") if t.name == STOVE_MOKA[:-5])
-    env = env_lib.TabletopEnv([task], env_lib.EnvConfig(render=False))
-    tb, plans = env.task_batch([0]), expert_lib.plan_batch(env, [0])
-
-    @jax.jit
-    def run(keys, tb, plans):
-        return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=task.max_steps)
-
-    final, _ = run(jax.random.split(jax.random.PRNGKey(3), 1), tb, plans)
-    assert bool(final.success[0]), int(final.step[0])
-    assert int(final.step[0]) > 20  # it took a knob turn and a pick-and-place, not a free success at reset
-
-
-@pytest.mark.slow
 def test_expert_puts_two_objects_in_one_basket_in_mjx():
     """Alphabet soup and cream cheese into one basket, side by side (~45 s on CPU, no rendering)."""
     from sva_jax.sim import env as env_lib
@@ -374,8 +354,10 @@ def test_expert_puts_two_objects_in_one_basket_in_mjx():
     ("libero90", STACK_IN_TRAY[:-5], ("akita_black_bowl_2", "akita_black_bowl_1")),
 ])
 def test_expert_solves_new_libero_goals_in_mjx(suite, name, moved):
-    """A stack end to end in MJX, one world (one MJX compile: 244 s on a 2-core CPU shared with two other MJX
-    jobs; the scene's run of libero_expert.py took 61-114 s)."""
+    """A stack end to end in MJX, one world: a LIBERO task through the scene builder, the expert's plan and
+    the goal predicates (one MJX compile: 244 s on a 2-core CPU shared with two other MJX jobs; the scene's
+    run of libero_expert.py took 61-114 s). A conjunction of goals is the two-objects test's; the knob
+    turn the tiny suite's (test_sim)."""
     from sva_jax.sim import env as env_lib
     from sva_jax.sim import expert as expert_lib
     from sva_jax.sim import predicates, rollout
