@@ -10,9 +10,10 @@ grid when all variants are done.
 
 Intervals: success rates carry the Wilson interval the evaluator computed
 (``sva_jax.metrics.wilson_interval``); trace errors a percentile bootstrap
-over episodes (``runner.bootstrap_ci``). Open-loop action MSE, PSNR and FVD
-are single numbers over the held-out windows (metrics.json keeps no
-per-window values), drawn without an interval and marked so.
+over episodes and open-loop action MSE, PSNR, SSIM and FVD one over the
+held-out windows (``sva_jax.metrics.bootstrap``, computed by the runner and
+the evaluator). A panel none of whose bars has an interval (a table from
+before the evaluator kept per-window values) says "(no interval)".
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import tyro
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from experiments.tables import ResultsError, load_table
+from experiments.tables import OPEN_LOOP_INTERVALS, ResultsError, load_table
 from sva_jax import cli
 from sva_jax import io as atomic_io
 
@@ -70,8 +71,10 @@ def metrics_of(doc: dict) -> tuple[Metric, ...]:
         out += [Metric("success", f"success rate, {name} traces", "success_ci", name),
                 Metric("trace_error_px", f"trace error (px), {name} traces", "trace_error_ci", name)]
     fvd_names = sorted({r["fvd_metric"] for r in doc["rows"] if r.get("fvd_metric")}) or ["FVD"]
-    out += [Metric("action_mse", "action MSE, open loop", None), Metric("fvd", " / ".join(fvd_names), None),
-            Metric("psnr_db", "PSNR (dB), open loop", None)]
+    out += [Metric("action_mse", "action MSE, open loop", OPEN_LOOP_INTERVALS["action_mse"]),
+            Metric("fvd", " / ".join(fvd_names), OPEN_LOOP_INTERVALS["fvd"]),
+            Metric("psnr_db", "PSNR (dB), open loop", OPEN_LOOP_INTERVALS["psnr_db"]),
+            Metric("ssim", "SSIM, open loop", OPEN_LOOP_INTERVALS["ssim"])]
     return tuple(out)
 
 
@@ -93,7 +96,7 @@ def panels(doc: dict) -> tuple[Panel, ...]:
     for metric in metrics_of(doc):
         bars = tuple(b for b in (_bar(r, metric) for r in doc["rows"] if "skipped" not in r) if b is not None)
         if bars:
-            note = "" if metric.interval else " (no interval)"
+            note = "" if any(b.interval for b in bars) else " (no interval)"
             out.append(Panel(metric.label + note, bars, unit_range=metric.field == "success"))
     return tuple(out)
 

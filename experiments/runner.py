@@ -20,12 +20,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import time
-from typing import Callable, Literal, Sequence
-
-import numpy as np
+from typing import Callable, Literal
 
 from sva_jax import config as config_lib
 from sva_jax import io as atomic_io
@@ -34,6 +31,7 @@ from sva_jax.data import traces as trace_files
 from sva_jax.eval import episodes as episodes_lib
 from sva_jax.eval.config import EvalConfig
 from sva_jax.logging import McapLogger
+from sva_jax.metrics.bootstrap import bootstrap_ci
 from sva_jax.suite import SUITES, task_names
 from sva_jax.train import checkpoint as ckpt_lib
 
@@ -61,6 +59,9 @@ class Experiment:
     # --traces sets every variant is evaluated on; the first fills the row, the others (e.g. "human")
     # are nested in it under their trace-set name
     trace_sets: tuple[str, ...] = ("held_out",)
+    # open-loop windows (EvalConfig.window_traces): "policy" (each variant's own trace spans) or "beyond"
+    # (variable spans ending after the last predicted frame: the same windows and traces for every variant)
+    window_traces: Literal["policy", "beyond"] = "policy"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +77,8 @@ class ExperimentConfig:
     extra_video: tuple[str, ...] = ()  # cross-embodiment video files (human hands in the paper) for `actionless`
     traces_per_task: int | None = None  # held-out traces per unseen task (default 5)
     eval_seeds: int = 3  # rollouts per trace
+    windows: int = 256  # held-out windows for the open-loop metrics (all when fewer exist; paper: 256)
+    i3d_weights: str | None = None  # Kinetics-400 I3D checkpoint for FVD; without it the named VAE surrogate
     seed: int = 0
     progress: bool = True
 
@@ -97,29 +100,31 @@ def _trained(cfg: TrainConfig) -> bool:
     return all(ckpt_lib.stage_done(cfg.resolved_run_dir(), s) is not None for s in cfg.stages)
 
 
-def _evaluated(metrics_path: str, run_dir: str, stages: tuple[str, ...]) -> bool:
+def eval_folder(experiment: Experiment, traces: str) -> str:
+    """The evaluation's folder under ``RUN/eval/``: the trace set's name, with ``_beyond`` for held-out
+    evaluations whose open-loop windows take traces beyond the prediction window (a run shared by two
+    experiments keeps both evaluations)."""
+    name = episodes_lib.trace_set_name(traces)
+    return f"{name}_beyond" if traces == "held_out" and experiment.window_traces == "beyond" else name
+
+
+def _evaluated(metrics_path: str, run_dir: str, stages: tuple[str, ...], open_loop: bool = False) -> bool:
+    """metrics.json is newer than the checkpoint (and, for ``open_loop``, has per-window intervals)."""
     if not os.path.exists(metrics_path):
         return False
     done = [ckpt_lib.stage_done_path(run_dir, s) for s in stages]
-    return os.path.getmtime(metrics_path) >= max(os.path.getmtime(p) for p in done)
-
-
-def bootstrap_ci(values: Sequence[float], confidence: float = 0.95, resamples: int = 2000,
-                 seed: int = 0) -> tuple[float, float] | None:
-    """Percentile-bootstrap interval of the mean of the finite ``values`` (None for fewer than two)."""
-    x = np.asarray([v for v in values if v is not None and math.isfinite(v)], np.float64)
-    if len(x) < 2:
-        return None
-    rng = np.random.default_rng(seed)
-    means = x[rng.integers(0, len(x), size=(resamples, len(x)))].mean(axis=1)
-    tail = 50.0 * (1.0 - confidence)
-    low, high = np.percentile(means, [tail, 100.0 - tail])
-    return float(low), float(high)
+    if os.path.getmtime(metrics_path) < max(os.path.getmtime(p) for p in done):
+        return False
+    if not open_loop:
+        return True
+    with open(metrics_path) as f:
+        ol = json.load(f)["metrics"].get("open_loop")
+    return ol is None or "window_selection" in ol  # None: the policy has no open loop (nothing to redo)
 
 
 def closed_loop(metrics_doc: dict, video_dir: str) -> dict:
-    """Success (Wilson interval, from metrics.json), trace error (bootstrap interval over episodes), device
-    and the first rollout video (a path under ``video_dir``) of one evaluation."""
+    """Success (Wilson interval, from metrics.json), trace error (``metrics.bootstrap_ci`` over episodes),
+    device and the first rollout video (a path under ``video_dir``) of one evaluation."""
     m = metrics_doc["metrics"]
     s = m["success"]["overall"]
     ci = bootstrap_ci([e.get("trace_error") for e in metrics_doc.get("episodes") or ()])
@@ -133,16 +138,22 @@ def closed_loop(metrics_doc: dict, video_dir: str) -> dict:
     }
 
 
-def row(variant: Variant, key: str, metrics_doc: dict, trace_set: str = "held_out") -> dict:
-    """One table row from an evaluation's metrics.json (``key``: the run folder, under the table's folder)."""
+def row(variant: Variant, key: str, metrics_doc: dict, trace_set: str = "held_out", folder: str | None = None) -> dict:
+    """One table row from an evaluation's metrics.json (``key``: the run folder, under the table's folder;
+    ``folder``: the evaluation's, under ``key/eval``, default the trace set's name)."""
     m = metrics_doc["metrics"]
     ol = m.get("open_loop") or {}
     fvd = ol.get("fvd") or {}
+    selection = ol.get("window_selection") or {}
     return {
         "variant": variant.name, "run": key,
-        **closed_loop(metrics_doc, os.path.join(key, "eval", episodes_lib.trace_set_name(trace_set))),
-        "action_mse": ol.get("action_mse"), "psnr_db": ol.get("psnr_db"),
-        "ssim": ol.get("ssim"), "fvd_metric": fvd.get("metric"), "fvd": fvd.get("value"),
+        **closed_loop(metrics_doc, os.path.join(key, "eval", folder or episodes_lib.trace_set_name(trace_set))),
+        "action_mse": ol.get("action_mse"), "action_mse_ci": ol.get("action_mse_ci"),
+        "psnr_db": ol.get("psnr_db"), "psnr_db_ci": ol.get("psnr_db_ci"),
+        "ssim": ol.get("ssim"), "ssim_ci": ol.get("ssim_ci"),
+        "fvd_metric": fvd.get("metric"), "fvd": fvd.get("value"), "fvd_ci": fvd.get("ci"),
+        "windows": ol.get("windows"), "window_traces": selection.get("traces"),
+        "windows_digest": selection.get("digest"),
         "rollout_s": metrics_doc.get("timing", {}).get("run_s"),
     }
 
@@ -166,18 +177,47 @@ def extra_trace_sets(experiment: Experiment) -> tuple[str, ...]:
     return tuple(episodes_lib.trace_set_name(t) for t in experiment.trace_sets[1:])
 
 
+def _interval_cell(r: dict, field: str, fmt: str) -> str:
+    ci = r.get(f"{field}_ci")
+    return _num(r.get(field), fmt) + ("" if ci is None or r.get(field) is None else
+                                      f" [{ci[0]:{fmt}}, {ci[1]:{fmt}}]")
+
+
+_WINDOW_TRACES = {"policy": "each variant's own trace spans",
+                  "beyond": "traces that end after the last predicted frame"}
+
+
+def windows_note(rows: list[dict]) -> str | None:
+    """Which open-loop windows the rows were scored on, and whether every variant had the same ones."""
+    measured = [r for r in rows if "skipped" not in r and r.get("windows_digest")]
+    if not measured:
+        return None
+    counts = sorted({r["windows"] for r in measured})
+    kinds = sorted({r.get("window_traces") or "policy" for r in measured})
+    digests = {r["windows_digest"] for r in measured}
+    same = (f"the same windows for every variant (digest {next(iter(digests))})" if len(digests) == 1 else
+            "DIFFERENT windows: " + ", ".join(f"{r['variant']} {r['windows_digest']}" for r in measured))
+    return (f"Open loop on {' / '.join(map(str, counts))} held-out windows, "
+            f"{'; '.join(_WINDOW_TRACES.get(k, k) for k in kinds)}: {same}. Brackets: 95 % percentile-bootstrap "
+            "intervals over windows (FVD: the distance recomputed on resampled windows).")
+
+
 def format_table(experiment: Experiment, rows: list[dict], header: dict) -> str:
     lines = [f"# {experiment.name}: {experiment.question}", ""]
     lines += [f"- {k}: {v}" for k, v in header.items()]
-    lines += ["", "| variant | success (95 % CI) | trace error (px, 95 % CI) | action MSE | PSNR (dB) | FVD |",
-              "| --- | --- | --- | --- | --- | --- |"]
+    lines += ["", ("| variant | success (95 % CI) | trace error (px, 95 % CI) | action MSE (95 % CI) | PSNR (dB) | "
+                   "SSIM | FVD |"), "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         if "skipped" in r:
-            lines.append(f"| {r['variant']} | skipped: {r['skipped']} | | | | |")
+            lines.append(f"| {r['variant']} | skipped: {r['skipped']} | | | | | |")
             continue
-        fvd = "n/a" if r["fvd"] is None else f"{r['fvd']:.3f} ({r['fvd_metric']})"
-        lines.append(f"| {r['variant']} | {_success_cell(r)} | {_trace_cell(r)} | {_num(r['action_mse'], '.4f')} | "
-                     f"{_num(r['psnr_db'], '.2f')} | {fvd} |")
+        fvd = "n/a" if r["fvd"] is None else f"{_interval_cell(r, 'fvd', '.3f')} ({r['fvd_metric']})"
+        lines.append(f"| {r['variant']} | {_success_cell(r)} | {_trace_cell(r)} | "
+                     f"{_interval_cell(r, 'action_mse', '.4f')} | {_interval_cell(r, 'psnr_db', '.2f')} | "
+                     f"{_interval_cell(r, 'ssim', '.3f')} | {fvd} |")
+    note = windows_note(rows)
+    if note:
+        lines += ["", note]
     for name in extra_trace_sets(experiment):
         lines += ["", f"## --traces {name}", "", "| variant | success (95 % CI) | trace error (px, 95 % CI) |",
                   "| --- | --- | --- |"]
@@ -304,18 +344,21 @@ def run(cfg: ExperimentConfig, experiment: Experiment, train_fn: Callable | None
         for traces in experiment.trace_sets:
             if traces in plan.unavailable:
                 continue
-            metrics_path = os.path.join(run_dir, "eval", episodes_lib.trace_set_name(traces), "metrics.json")
-            if not _evaluated(metrics_path, run_dir, tcfg.stages):
+            out = os.path.join(run_dir, "eval", eval_folder(experiment, traces))
+            metrics_path = os.path.join(out, "metrics.json")
+            if not _evaluated(metrics_path, run_dir, tcfg.stages, open_loop=traces == "held_out"):
                 eval_fn(EvalConfig(traces=traces, run_dir=run_dir, tasks=plan.unseen, seeds=cfg.eval_seeds,
-                                   traces_per_task=cfg.traces_per_task, seed=cfg.seed, progress=cfg.progress))
+                                   traces_per_task=cfg.traces_per_task, seed=cfg.seed, progress=cfg.progress,
+                                   out=out, windows=cfg.windows, window_traces=experiment.window_traces,
+                                   i3d_weights=cfg.i3d_weights))
             with open(metrics_path) as f:
                 docs[traces] = json.load(f)
         primary, *extra = experiment.trace_sets
-        rows.append(row(variant, key, docs[primary], primary))
+        rows.append(row(variant, key, docs[primary], primary, eval_folder(experiment, primary)))
         for traces in extra:
             name = episodes_lib.trace_set_name(traces)
             rows[-1][name] = ({"skipped": plan.unavailable[traces]} if traces in plan.unavailable else
-                              closed_loop(docs[traces], os.path.join(key, "eval", name)))
+                              closed_loop(docs[traces], os.path.join(key, "eval", eval_folder(experiment, traces))))
         r = rows[-1]
         print(f"[{experiment.name}] {variant.name}: success {r['successes']}/{r['episodes']}, "
               f"trace error {_num(r['trace_error_px'], '.2f')} px", flush=True)

@@ -17,7 +17,10 @@ class ResultsError(ValueError):
 
 _NUMBER = (int, float)
 _CLOSED_LOOP_FIELDS = {"episodes": int, "successes": int, "success": _NUMBER, "trace_error_px": _NUMBER}
-_OPTIONAL_FIELDS = {"action_mse": _NUMBER, "psnr_db": _NUMBER, "fvd": _NUMBER}
+_OPTIONAL_FIELDS = {"action_mse": _NUMBER, "psnr_db": _NUMBER, "ssim": _NUMBER, "fvd": _NUMBER}
+# open-loop intervals: [low, high] from the evaluator's bootstrap over windows; absent or None in tables
+# written before metrics.json held them (or where the metric itself is missing)
+OPEN_LOOP_INTERVALS = {"action_mse": "action_mse_ci", "psnr_db": "psnr_db_ci", "ssim": "ssim_ci", "fvd": "fvd_ci"}
 
 
 def _check_interval(value: Any, where: str) -> None:
@@ -39,8 +42,9 @@ def _check_closed_loop(r: dict, where: str, optional: dict) -> None:
         if not isinstance(value, kind) or isinstance(value, bool):
             raise ResultsError(f"{where}.{name}: not a number: {value!r}")
     _check_interval(r.get("success_ci"), f"{where}.success_ci")
-    if r.get("trace_error_ci") is not None:
-        _check_interval(r["trace_error_ci"], f"{where}.trace_error_ci")
+    for name in ("trace_error_ci", *(OPEN_LOOP_INTERVALS[m] for m in optional if m in OPEN_LOOP_INTERVALS)):
+        if r.get(name) is not None:
+            _check_interval(r[name], f"{where}.{name}")
 
 
 def load_table(path: str) -> dict:

@@ -1,7 +1,12 @@
 """Trace encoding ablations (paper Fig. 7): spatial alignment and variable-length traces.
 
-Scored by FVD (or its named VAE surrogate) on held-out windows of the unseen
-tasks, alongside closed-loop success and trace following.
+Scored as in the paper: FVD (I3D with ``--i3d-weights``, else its named VAE
+surrogate), PSNR and SSIM on 256 held-out windows of the unseen tasks (all
+of them where fewer exist) whose traces extend beyond the prediction window
+(``window_traces="beyond"``: a variable span ending after the last predicted
+frame). Every variant, the fixed-span one included, is scored on the same
+windows with the same traces; the table prints their digest. Closed-loop
+success and trace following stand beside them.
 """
 
 import dataclasses
@@ -19,6 +24,7 @@ def _sva(trace_mode: str, span: str):
 EXPERIMENT = Experiment(
     name="trace_encoding",
     question="do spatially aligned, variable-length traces predict better futures?",
+    window_traces="beyond",
     variants=(
         Variant("aligned_variable", "SVA: trace channel-stacked with the frames, spans beyond the window",
                 _sva("channel", "variable")),

@@ -18,7 +18,7 @@ from typing import Literal, Mapping, Sequence
 
 import tyro
 
-from experiments.tables import ResultsError, load_table
+from experiments.tables import OPEN_LOOP_INTERVALS, ResultsError, load_table
 from sva_jax import cli
 
 EXPERIMENT_NAMES = ("steerability", "actionless", "trace_encoding")
@@ -27,11 +27,12 @@ Status = Literal["reproduced", "not reproduced", "inconclusive", "not measured"]
 
 RULE = (
     "Rule: each claim compares two variants on one metric and judges its direction, not its size. "
-    "With a 95 % interval on both (Wilson for success rates, bootstrap over episodes for trace errors): "
-    "reproduced when the intervals do not overlap and ours is on the claimed side, not reproduced when they do "
-    "not overlap and it is on the other side, inconclusive when they overlap. Open-loop action MSE and FVD are "
-    "single numbers over the held-out windows (no interval): the sign of the difference decides, and the verdict "
-    "says \"point estimates\" (equal numbers: inconclusive). A missing result file, variant or metric: not measured."
+    "With a 95 % interval on both (Wilson for success rates, percentile bootstrap over episodes for trace errors "
+    "and over held-out windows for open-loop action MSE and FVD): reproduced when the intervals do not overlap "
+    "and ours is on the claimed side, not reproduced when they do not overlap and it is on the other side, "
+    "inconclusive when they overlap. Where either has no interval (results written before the evaluator kept "
+    "per-window values, or a single window) the sign of the difference decides and the verdict says "
+    "\"point estimates\" (equal numbers: inconclusive). A missing result file, variant or metric: not measured."
 )
 
 
@@ -76,7 +77,7 @@ CLAIMS = (
           "steerability", "trace_error_px", "sva", "dp_tr", lower_is_better=True, trace_set="human"),
 )
 
-_INTERVALS = {"success": "success_ci", "trace_error_px": "trace_error_ci"}
+_INTERVALS = {"success": "success_ci", "trace_error_px": "trace_error_ci", **OPEN_LOOP_INTERVALS}
 
 
 @dataclasses.dataclass(frozen=True)

@@ -67,12 +67,17 @@ class StandIns:
                                    1.0 if cfg.model == "sva" else 5.0)
         else:
             fvd = 1.5 if cfg.family.run_name(cfg) == "sva-channel" else 2.5
-            open_loop = {"windows": 8, "action_mse": 0.1, "psnr_db": 20.0, "ssim": 0.5,
-                         "fvd": {"metric": "FVD-VAE", "value": fvd, "num_real": 8, "num_generated": 8}}
+            open_loop = {"windows": 8, "action_mse": 0.1, "action_mse_ci": [0.08, 0.12], "psnr_db": 20.0,
+                         "psnr_db_ci": [19.0, 21.0], "ssim": 0.5, "ssim_ci": [0.45, 0.55],
+                         "fvd": {"metric": "FVD-VAE", "value": fvd, "num_real": 8, "num_generated": 8,
+                                 "ci": [fvd - 0.2, fvd + 0.3], "resamples": 200},
+                         "window_selection": {"traces": ecfg.window_traces, "candidates": 8,
+                                              "digest": f"{ecfg.window_traces}-{ecfg.windows}-{ecfg.seed}"}}
             results = fake_results(cfg.model, ecfg.tasks, 5 * ecfg.seeds, HELD_OUT_SUCCESSES[cfg.model],
                                    4.0 + HELD_OUT_SUCCESSES[cfg.model], open_loop)
         header = {"policy": cfg.model, "trace_set": name, "device": "cpu"}
-        outputs.write_outputs(results, os.path.join(ecfg.run_dir, "eval", name), header, {}, video_size=32)
+        outputs.write_outputs(results, ecfg.out or os.path.join(ecfg.run_dir, "eval", name), header, {},
+                              video_size=32)
 
 
 def _base_name(path):
@@ -169,6 +174,15 @@ def test_experiments_share_identical_runs_and_change_only_their_factor(cfg, plot
     assert [(c.trace_mode, c.data.trace_span) for c, _ in fake.trained] == [("sequence", "variable"),
                                                                           ("channel", "fixed")]
     assert rows[0]["run"] == "sva-channel-variable-actionless" and rows[0]["fvd"] == 1.5 and rows[1]["fvd"] == 2.5
+    # scored on windows whose traces extend beyond the prediction window, kept apart from steerability's
+    held_out = [e for e in fake.evaluated if e.traces == "held_out"]
+    assert [(e.window_traces, e.windows, os.path.basename(e.out)) for e in held_out[-3:]] == [
+        ("beyond", 256, "held_out_beyond")] * 3
+    assert held_out[0].window_traces == "policy" and os.path.basename(held_out[0].out) == "held_out"
+    assert {r["windows_digest"] for r in rows} == {"beyond-256-0"} and rows[0]["fvd_ci"] == [1.3, 1.8]
+    table = open(os.path.join(cfg.out, "tiny-tiny", "trace_encoding.md")).read()
+    assert "| 1.500 [1.300, 1.800] (FVD-VAE) |" in table and "0.1000 [0.0800, 0.1200]" in table
+    assert "after the last predicted frame: the same windows for every variant (digest beyond-256-0)" in table
 
     fake.trained.clear()
     rows = run(cfg, run_cli.EXPERIMENTS["actionless"], fake.train, fake.eval)

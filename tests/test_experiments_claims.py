@@ -12,6 +12,7 @@ from test_experiments import fake_results
 
 from experiments import actionless, plots, steerability, trace_encoding, verdict
 from experiments.runner import closed_loop, row, table_doc
+from sva_jax import metrics as metrics_lib
 from sva_jax.metrics import wilson_interval
 
 HEADER = {"preset": "demo", "suite": "tiny"}
@@ -104,6 +105,46 @@ def test_judge_without_intervals_and_lower_is_better():
     assert verdict.judge(with_ci, verdict.Estimate("dp", 5.0, None, "cpu"), True)[1] == "point estimates, no interval"
 
 
+def _with_window_mse(doc: dict, per_window: np.ndarray) -> dict:
+    """metrics_doc's open loop from per-window action MSEs, pooled and bootstrapped as the evaluator does."""
+    doc["metrics"]["open_loop"].update(action_mse=metrics_lib.weighted_mean(per_window),
+                                       action_mse_ci=list(metrics_lib.bootstrap_ci(per_window)))
+    return doc
+
+
+def test_open_loop_intervals_turn_point_estimates_into_interval_verdicts(tmp_path):
+    spread = np.random.default_rng(0).normal(0.0, 0.05, 64)
+    narrow = np.random.default_rng(1).normal(0.0, 0.002, 256)
+    point = {"sva": metrics_doc(20, action_mse=0.09), "dp_tr": metrics_doc(2, action_mse=0.10)}
+    close = {"sva": _with_window_mse(metrics_doc(20, action_mse=0.0), spread + 0.09),
+             "dp_tr": _with_window_mse(metrics_doc(2, action_mse=0.0), spread + 0.10)}
+    apart = {"sva": _with_window_mse(metrics_doc(20, action_mse=0.0), narrow + 0.05),
+             "dp_tr": _with_window_mse(metrics_doc(2, action_mse=0.0), narrow + 0.10)}
+    claim_a = {}
+    for name, docs in (("point", point), ("close", close), ("apart", apart)):
+        (a,) = [v for v in verdict.verdicts({"steerability": table(steerability.EXPERIMENT, docs)})
+                if v.claim.key == "a"]
+        claim_a[name] = (a.status, a.reason)
+    assert claim_a == {"point": ("reproduced", "point estimates, no interval"),
+                       "close": ("inconclusive", "95 % intervals overlap"),  # same 0.01 gap as "point"
+                       "apart": ("reproduced", "95 % intervals disjoint")}
+    doc = table(steerability.EXPERIMENT, close)
+    assert doc["rows"][0]["action_mse"] == pytest.approx(0.09 + spread.mean())
+    lo, hi = doc["rows"][0]["action_mse_ci"]
+    assert lo < doc["rows"][0]["action_mse"] < hi
+    text = verdict.format_verdicts(verdict.verdicts({"steerability": doc}))
+    assert f"sva {doc['rows'][0]['action_mse']:.4g} [{lo:.2f}, {hi:.2f}]" in text
+    _, panels = plots.bar_figure(doc)
+    (mse,) = [p for p in panels if p.title.startswith("action MSE")]
+    assert mse.title == "action MSE, open loop" and mse.bars[0].interval == pytest.approx((lo, hi))
+
+    bad = json.loads(json.dumps(doc))
+    bad["rows"][0]["fvd_ci"] = [1.0]
+    (tmp_path / "steerability.json").write_text(json.dumps(bad))
+    with pytest.raises(verdict.ResultsError, match=r"rows\[0\]\.fvd_ci: expected \[low, high\]"):
+        verdict.load_table(str(tmp_path / "steerability.json"))
+
+
 def test_verdict_table_and_cli(results, tmp_path, capsys):
     text = verdict.format_verdicts(verdict.verdicts(results))
     b1 = next(line for line in text.splitlines() if line.startswith("| (b1)"))
@@ -145,7 +186,7 @@ def test_bar_chart_has_a_bar_per_measured_variant(results, tmp_path, capsys):
     assert titles == ["success rate, held_out traces", "trace error (px), held_out traces",
                       "success rate, human traces", "trace error (px), human traces",
                       "action MSE, open loop (no interval)", "FVD-VAE (no interval)",
-                      "PSNR (dB), open loop (no interval)"]
+                      "PSNR (dB), open loop (no interval)", "SSIM, open loop (no interval)"]
     fvd = panels[titles.index("FVD-VAE (no interval)")]
     assert [b.variant for b in fvd.bars] == ["sva", "uva"]  # the diffusion policies predict no video
     assert len(fig.axes) == len(panels)

@@ -6,6 +6,10 @@
     python -m sva_jax.eval --traces drawings/ --run-dir runs/RUN # TASK.png / TASK_seed<K>.png
     python -m sva_jax.eval --policy expert --suite tiny --traces human --out runs/expert_eval/human
 
+``--traces held_out`` with a trained policy adds the open-loop metrics on
+held-out windows (``--windows``, ``--window-traces``; per-window values in
+``open_loop_windows.json`` beside metrics.json).
+
 Input problems (unknown task, unreadable trace file, trace outside the
 image, missing run folder or checkpoint) print one ``error:`` line naming
 the file and field and exit with code 2 before anything is written.
@@ -145,13 +149,16 @@ def run(cfg: EvalConfig, policy=None) -> tuple[EvalResults, str]:
     cfg = dataclasses.replace(cfg, suite=suite)
 
     results = evaluate(eval_policy, episodes, cfg)
+    extra_files = {}
     if cfg.open_loop and cfg.traces == "held_out" and bundle is not None:
-        from sva_jax.eval.openloop import open_loop_metrics
+        from sva_jax.eval.openloop import WINDOWS_FILE, open_loop_metrics
 
         tasks = episodes_lib.select_tasks(get_suite(suite), cfg.tasks)
-        results.metrics["open_loop"] = open_loop_metrics(
+        open_loop = open_loop_metrics(
             bundle, episodes_lib.held_out_datasets(data_dir, tasks), cfg.windows, cfg.window_batch, cfg.seed,
-            cfg.i3d_weights)
+            cfg.i3d_weights, cfg.window_traces, cfg.fvd_resamples)
+        results.metrics["open_loop"] = open_loop.summary
+        extra_files[WINDOWS_FILE] = open_loop.windows_doc()
     header = {
         "policy": eval_policy.name,
         "model": getattr(bundle, "model", "expert"),
@@ -167,7 +174,7 @@ def run(cfg: EvalConfig, policy=None) -> tuple[EvalResults, str]:
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
     }
     config = dataclasses.asdict(cfg)
-    out = outputs.write_outputs(results, out_dir, header, config, cfg.mcap_every, cfg.video_size)
+    out = outputs.write_outputs(results, out_dir, header, config, cfg.mcap_every, cfg.video_size, extra_files)
     return results, out
 
 

@@ -31,6 +31,8 @@ class EvalConfig:
     open_loop: bool = True  # held_out with a trained policy: action MSE (+ PSNR/SSIM/FVD) on held-out windows
     windows: int = 256  # held-out windows for the open-loop metrics (paper: 256)
     window_batch: int = 32  # windows per policy call (the last batch is padded: one compiled shape)
+    window_traces: Literal["policy", "beyond"] = "policy"  # open-loop traces: the policy's own span, or (beyond) variable spans ending after the last predicted frame, the same for every policy
+    fvd_resamples: int = 200  # bootstrap replicates of the open-loop FVD over windows (0: no FVD interval)
     i3d_weights: str | None = None  # Kinetics-400 I3D checkpoint (.npz / .pt) for FVD; without it the VAE surrogate
     shadows: bool = True  # renderer shadow rays
     progress: bool = True  # tqdm bar over replanning steps
@@ -48,3 +50,5 @@ class EvalConfig:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         if min(self.mcap_every, self.trace_resample, self.windows, self.window_batch, self.image_size) < 1:
             raise ValueError("mcap_every, trace_resample, windows, window_batch and image_size must be >= 1")
+        if self.fvd_resamples < 0:
+            raise ValueError(f"fvd_resamples must be >= 0, got {self.fvd_resamples}")

@@ -1,5 +1,11 @@
 """Evaluation outputs: metrics.json, report.md, mp4 rollouts with the trace drawn over them, an MCAP log.
 
+Open-loop evaluations add ``open_loop_windows.json``: one line per held-out
+window (its file, demo, step, trace span and its own action MSE, PSNR,
+SSIM). metrics.json keeps the pooled values, their 95 % intervals and the
+windows' digest, so tables read one small file and a reader can still
+recompute any interval from the windows.
+
 Everything is written into a temporary folder beside the destination and
 renamed onto it at the end, so a failed run leaves no partial output (and
 an earlier result under the same name stays until the new one is complete).
@@ -145,13 +151,14 @@ def format_table(metrics: dict) -> str:
     ol = metrics.get("open_loop")
     if ol:
         lines.append("")
-        lines.append(f"open loop on {ol['windows']} held-out windows: action MSE (normalized) {ol['action_mse']:.4f}")
+        lines.append(f"open loop on {ol['windows']} held-out windows (95 % bootstrap intervals): action MSE "
+                     f"(normalized) {ol['action_mse']:.4f}{_ci_text(ol.get('action_mse_ci'), '.4f')}")
         if "psnr_db" in ol:
-            ssim = "n/a" if ol.get("ssim") is None else f"{ol['ssim']:.3f}"
-            lines.append(f"  PSNR {ol['psnr_db']:.2f} dB, SSIM {ssim}")
+            ssim = "n/a" if ol.get("ssim") is None else f"{ol['ssim']:.3f}{_ci_text(ol.get('ssim_ci'), '.3f')}"
+            lines.append(f"  PSNR {ol['psnr_db']:.2f} dB{_ci_text(ol.get('psnr_db_ci'), '.2f')}, SSIM {ssim}")
             fvd = ol.get("fvd")
             if fvd:
-                lines.append(f"  {fvd['metric']}: {fvd['value']:.2f}")
+                lines.append(f"  {fvd['metric']}: {fvd['value']:.2f}{_ci_text(fvd.get('ci'), '.2f')}")
     return "\n".join(lines)
 
 
@@ -182,13 +189,21 @@ def _report_md(results, metrics: dict, header: dict, videos: list[str]) -> str:
               "curves resampled by arc length):", ""] + rows
     ol = metrics.get("open_loop")
     if ol:
-        lines += ["", f"## Open loop ({ol['windows']} held-out windows)", "",
-                  f"- action MSE (normalized to [-1, 1] with the run's action stats): {ol['action_mse']:.4f}"]
+        sel = ol.get("window_selection") or {}
+        chosen = (f"Windows: {ol['windows']} of {sel.get('candidates', '?')} candidates, traces "
+                  f"{sel.get('traces', 'policy')}, digest {sel.get('digest', '?')} (every window in "
+                  f"{sel.get('file', 'n/a')}). Brackets: 95 % percentile-bootstrap intervals over windows.")
+        mse = (f"- action MSE (normalized to [-1, 1] with the run's action stats): {ol['action_mse']:.4f}"
+               f"{_ci_text(ol.get('action_mse_ci'), '.4f')}")
+        lines += ["", f"## Open loop ({ol['windows']} held-out windows)", "", chosen, "", mse]
         if "psnr_db" in ol:
-            lines.append(f"- PSNR: {ol['psnr_db']:.2f} dB")
-            lines.append(f"- SSIM: {'n/a (frames smaller than the window)' if ol.get('ssim') is None else format(ol['ssim'], '.4f')}")
+            lines.append(f"- PSNR: {ol['psnr_db']:.2f} dB{_ci_text(ol.get('psnr_db_ci'), '.2f')}")
+            ssim = ("n/a (frames smaller than the window)" if ol.get("ssim") is None else
+                    f"{ol['ssim']:.4f}{_ci_text(ol.get('ssim_ci'), '.4f')}")
+            lines.append(f"- SSIM: {ssim}")
             fvd = ol.get("fvd")
-            lines.append(f"- {fvd['metric']}: {fvd['value']:.3f} ({fvd['num_real']} vs {fvd['num_generated']} clips)"
+            lines.append(f"- {fvd['metric']}: {fvd['value']:.3f}{_ci_text(fvd.get('ci'), '.3f')} "
+                         f"({fvd['num_real']} vs {fvd['num_generated']} clips, {fvd.get('resamples', 0)} resamples)"
                          if fvd else "- FVD: n/a")
     if videos:
         lines += ["", "## Videos", ""] + [f"- [{v}](videos/{v})" for v in videos]
@@ -196,9 +211,28 @@ def _report_md(results, metrics: dict, header: dict, videos: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _ci_text(ci, fmt: str) -> str:
+    return "" if not ci else f" [{ci[0]:{fmt}}, {ci[1]:{fmt}}]"
+
+
+def write_listing(path: str, doc: dict, key: str) -> None:
+    """JSON with the list ``doc[key]`` one item a line (a file of per-window records stays greppable)."""
+    def dump(v):
+        return json.dumps(_jsonable(v), allow_nan=False)
+
+    fields = [f"{dump(k)}: {dump(v)}" for k, v in doc.items() if k != key]
+    items = ",\n".join(dump(item) for item in doc[key])
+    with open(path, "w") as f:
+        f.write("{" + "".join(x + ", " for x in fields) + f"{dump(key)}: [\n{items}\n]}}\n")
+
+
 def write_outputs(results, out_dir: str, header: dict, config: dict, mcap_every: int = 2,
-                  video_size: int = 256) -> str:
-    """Write every output of an evaluation into ``out_dir`` atomically; returns the folder."""
+                  video_size: int = 256, extra_files: dict[str, dict] | None = None) -> str:
+    """Write every output of an evaluation into ``out_dir`` atomically; returns the folder.
+
+    ``extra_files``: file name -> a document with a "windows" list (the open-loop windows), written
+    beside metrics.json one window a line.
+    """
     metrics = results.metrics
     with atomic_dir(out_dir) as tmp:
         os.makedirs(os.path.join(tmp, "videos"))
@@ -213,6 +247,8 @@ def write_outputs(results, out_dir: str, header: dict, config: dict, mcap_every:
                "videos": videos, "timing": results.timing, "config": config}
         with open(os.path.join(tmp, "metrics.json"), "w") as f:
             json.dump(_jsonable(doc), f, indent=1, allow_nan=False)
+        for name, extra in (extra_files or {}).items():
+            write_listing(os.path.join(tmp, name), extra, "windows")
         with open(os.path.join(tmp, "report.md"), "w") as f:
             f.write(_report_md(results, metrics, header, videos))
         write_mcap(os.path.join(tmp, "eval.mcap"), results, config, mcap_every)

@@ -1,6 +1,7 @@
-"""sva_jax.metrics: success rates, trace following, action MSE, video metrics (PSNR/SSIM/FVD), I3D."""
+"""sva_jax.metrics: success rates, trace following, action MSE, video metrics (PSNR/SSIM/FVD), I3D, bootstrap intervals."""
 
 from sva_jax.metrics.action import action_mse
+from sva_jax.metrics.bootstrap import bootstrap_ci, bootstrap_indices, bootstrap_statistic_ci, weighted_mean
 from sva_jax.metrics.i3d import (
     I3D,
     convert_i3d_torch_to_npz,
@@ -26,27 +27,34 @@ from sva_jax.metrics.trace import (
 )
 from sva_jax.metrics.video import (
     FVD_I3D_NAME,
+    FVD_RESAMPLES,
     FVD_SURROGATE_NAME,
     feature_statistics,
     frechet_distance,
     frechet_distance_from_stats,
     fvd,
     fvd_from_features,
+    fvd_interval,
     fvd_surrogate,
     psnr,
     psnr_per_frame,
     ssim,
     ssim_per_frame,
+    video_features,
 )
 
 __all__ = [
     "FVD_I3D_NAME",
+    "FVD_RESAMPLES",
     "FVD_SURROGATE_NAME",
     "I3D",
     "SuccessRate",
     "SuccessReport",
     "TraceErrors",
     "action_mse",
+    "bootstrap_ci",
+    "bootstrap_indices",
+    "bootstrap_statistic_ci",
     "batched_directed_trace_error",
     "batched_trace_errors",
     "batched_trace_following_error",
@@ -57,6 +65,7 @@ __all__ = [
     "frechet_distance_from_stats",
     "fvd",
     "fvd_from_features",
+    "fvd_interval",
     "fvd_surrogate",
     "init_i3d_variables",
     "load_i3d_params",
@@ -74,5 +83,7 @@ __all__ = [
     "torch_state_dict_to_variables",
     "trace_errors",
     "trace_following_error",
+    "video_features",
+    "weighted_mean",
     "wilson_interval",
 ]

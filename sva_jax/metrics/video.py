@@ -14,6 +14,18 @@ FVD comes in two clearly separated flavours:
     function the caller passes (here: frozen-VAE spatio-temporal features).
     Its result is named "FVD-VAE (surrogate, not comparable to published
     FVD)" so the two can never be confused in tables or logs.
+
+``fvd_interval`` bootstraps a Fréchet distance over paired clips (clip i
+of the real set belongs with clip i of the generated one, e.g. one held-out
+window each): both sets are resampled with the same indices and the distance
+recomputed from the fixed features, so a replicate costs one covariance and
+two eigendecompositions, not a feature pass. A Fréchet distance between
+Gaussians fitted to N samples is biased upward as N shrinks, and a resample
+holds only ~63 % distinct clips, so the replicates sit above the full-sample
+value and the interval need not contain it: it measures how much the
+distance moves with the choice of clips, for comparing models evaluated on
+the same clips with the same seed (their replicates use the same index
+sets), not an interval around the population FVD.
 """
 
 from __future__ import annotations
@@ -23,6 +35,8 @@ from typing import Any, Callable, Mapping, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from sva_jax.metrics.bootstrap import CONFIDENCE, bootstrap_statistic_ci
 
 Array = Any
 
@@ -150,6 +164,9 @@ def frechet_distance(features_a: Array, features_b: Array) -> float:
 MAX_FEATURE_DIM = 4096
 
 
+FVD_RESAMPLES = 200  # replicates of a bootstrapped FVD (each one costs two D x D eigendecompositions)
+
+
 def _batched_features(videos: Array, feature_fn: Callable[[Array], Array], batch_size: int) -> np.ndarray:
     videos = videos if isinstance(videos, jax.Array) else np.asarray(videos)
     out = [
@@ -181,6 +198,26 @@ def fvd_from_features(real: np.ndarray, generated: np.ndarray, metric: str, extr
         "num_generated": int(generated.shape[0]),
         "feature_dim": int(real.shape[1]),
     }
+
+
+def video_features(videos: Array, feature_fn: Callable[[Array], Array], batch_size: int = 16) -> np.ndarray:
+    """(N, D) float64 features of videos (N, T, H, W, 3) through ``feature_fn``, ``batch_size`` clips a call."""
+    return _batched_features(videos, feature_fn, batch_size)
+
+
+def fvd_interval(real: np.ndarray, generated: np.ndarray, confidence: float = CONFIDENCE,
+                 resamples: int = FVD_RESAMPLES, seed: int = 0) -> tuple[float, float] | None:
+    """Percentile-bootstrap interval of the Fréchet distance over paired clips (see the module doc).
+
+    ``real`` and ``generated`` (N, D) features, row i of each from the same
+    clip pair; None for fewer than two pairs.
+    """
+    real = np.asarray(real, np.float64).reshape(len(real), -1)
+    generated = np.asarray(generated, np.float64).reshape(len(generated), -1)
+    if real.shape != generated.shape:
+        raise ValueError(f"paired features must have one shape, got {real.shape} and {generated.shape}")
+    return bootstrap_statistic_ci(len(real), lambda i: frechet_distance(real[i], generated[i]), confidence,
+                                  resamples, seed)
 
 
 def fvd_surrogate(
