@@ -385,7 +385,7 @@ def test_held_out_episodes_use_the_demo_state_and_track(bundle_run, env):
 
 @pytest.mark.slow
 def test_open_loop_metrics_use_normalized_actions_and_true_futures(bundle_run):
-    results, _, actions, stats, _ = bundle_run
+    results, out, actions, stats, _ = bundle_run
     ol = results.metrics["open_loop"]
     lo, hi = np.asarray(stats.minimum), np.asarray(stats.maximum)
     norm = lambda a: 2.0 * (a - lo) / (hi - lo) - 1.0
@@ -402,3 +402,8 @@ def test_open_loop_metrics_use_normalized_actions_and_true_futures(bundle_run):
     assert ol["psnr_db"] == pytest.approx(100.0)  # static scenes: the current frame is the future
     assert ol["ssim"] == pytest.approx(1.0, abs=1e-4)
     assert ol["fvd"]["metric"] == FVD_SURROGATE_NAME and abs(ol["fvd"]["value"]) < 1e-6
+    with open(os.path.join(out, "open_loop_windows.json")) as f:  # the windows beside metrics.json
+        per_window = json.load(f)
+    assert per_window["digest"] == ol["window_selection"]["digest"] and len(per_window["windows"]) == ol["windows"]
+    lo, hi = ol["action_mse_ci"]
+    assert lo < ol["action_mse"] < hi

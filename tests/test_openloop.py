@@ -92,6 +92,11 @@ def test_fvd_interval_resamples_pairs():
     a = metrics_lib.fvd_interval(real, noisy, resamples=50, seed=1)
     assert a == metrics_lib.fvd_interval(real, noisy, resamples=50, seed=1) and a[0] < a[1]
     assert metrics_lib.fvd_interval(real[:1], noisy[:1]) is None
+    # fewer clips than feature dimensions (I3D logits): the cross-Gram route gives the same distance
+    a, b = rng.normal(size=(20, 48)), 1.3 * rng.normal(size=(30, 48)) + 0.2
+    stats = metrics_lib.feature_statistics(a) + metrics_lib.feature_statistics(b)
+    assert metrics_lib.frechet_distance(a, b) == pytest.approx(metrics_lib.frechet_distance_from_stats(*stats),
+                                                               rel=1e-6)
 
 
 # ----------------------------------------------------------------------------- per-window values

@@ -154,9 +154,33 @@ def feature_statistics(features: Array) -> tuple[np.ndarray, np.ndarray]:
     return f.mean(axis=0), np.cov(f, rowvar=False)
 
 
+def _frechet_distance_gram(a: np.ndarray, b: np.ndarray) -> float:
+    """The same distance through the (N, M) cross-Gram matrix, for fewer samples than dimensions.
+
+    With centred, scaled samples X = (a - mean) / sqrt(N-1), Y likewise, S1 = X'X and S2 = Y'Y; the
+    non-zero eigenvalues of S1 S2 are the squared singular values of X Y', so
+    tr((S1 S2)^{1/2}) is the nuclear norm of X Y' and tr(S1) = ||X||_F^2: one
+    (N, M) singular value decomposition instead of two (D, D) eigendecompositions.
+    """
+    x = (a - a.mean(axis=0)) / np.sqrt(len(a) - 1)
+    y = (b - b.mean(axis=0)) / np.sqrt(len(b) - 1)
+    diff = a.mean(axis=0) - b.mean(axis=0)
+    tr_covmean = float(np.sum(np.linalg.svd(x @ y.T, compute_uv=False)))
+    return float(diff @ diff + np.sum(x * x) + np.sum(y * y) - 2.0 * tr_covmean)
+
+
 def frechet_distance(features_a: Array, features_b: Array) -> float:
-    """Fréchet distance between Gaussians fitted to two sets of feature vectors (N,D) and (M,D)."""
-    return frechet_distance_from_stats(*feature_statistics(features_a), *feature_statistics(features_b))
+    """Fréchet distance between Gaussians fitted to two sets of feature vectors (N,D) and (M,D).
+
+    Where both sets have fewer vectors than dimensions (I3D's 400 logits of a
+    few hundred clips) it is computed exactly through their cross-Gram matrix.
+    """
+    a = np.asarray(features_a, np.float64)
+    b = np.asarray(features_b, np.float64)
+    a, b = a.reshape(a.shape[0], -1), b.reshape(b.shape[0], -1)
+    if min(len(a), len(b)) >= 2 and a.shape[1] == b.shape[1] and max(len(a), len(b)) < a.shape[1]:
+        return _frechet_distance_gram(a, b)
+    return frechet_distance_from_stats(*feature_statistics(a), *feature_statistics(b))
 
 
 # ------------------------------------------------------------------------------------- FVD
