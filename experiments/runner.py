@@ -77,7 +77,7 @@ class ExperimentConfig:
     extra_video: tuple[str, ...] = ()  # cross-embodiment video files (human hands in the paper) for `actionless`
     traces_per_task: int | None = None  # held-out traces per unseen task (default 5)
     eval_seeds: int = 3  # rollouts per trace
-    windows: int = 256  # held-out windows for the open-loop metrics (all when fewer exist; paper: 256)
+    windows: int = EvalConfig.windows  # held-out windows for the open-loop metrics (all when fewer exist; paper: 256)
     i3d_weights: str | None = None  # Kinetics-400 I3D checkpoint for FVD; without it the named VAE surrogate
     seed: int = 0
     progress: bool = True

@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
+from sva_jax.metrics.video import FVD_RESAMPLES
+
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
@@ -32,7 +34,7 @@ class EvalConfig:
     windows: int = 256  # held-out windows for the open-loop metrics (paper: 256)
     window_batch: int = 32  # windows per policy call (the last batch is padded: one compiled shape)
     window_traces: Literal["policy", "beyond"] = "policy"  # open-loop traces: the policy's own span, or (beyond) variable spans ending after the last predicted frame, the same for every policy
-    fvd_resamples: int = 200  # bootstrap replicates of the open-loop FVD over windows (0: no FVD interval)
+    fvd_resamples: int = FVD_RESAMPLES  # bootstrap replicates of the open-loop FVD over windows (0: no FVD interval)
     i3d_weights: str | None = None  # Kinetics-400 I3D checkpoint (.npz / .pt) for FVD; without it the VAE surrogate
     shadows: bool = True  # renderer shadow rays
     progress: bool = True  # tqdm bar over replanning steps
