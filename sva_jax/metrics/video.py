@@ -14,6 +14,18 @@ FVD comes in two clearly separated flavours:
     function the caller passes (here: frozen-VAE spatio-temporal features).
     Its result is named "FVD-VAE (surrogate, not comparable to published
     FVD)" so the two can never be confused in tables or logs.
+
+``fvd_interval`` bootstraps a Fréchet distance over paired clips (clip i
+of the real set belongs with clip i of the generated one, e.g. one held-out
+window each): both sets are resampled with the same indices and the distance
+recomputed from the fixed features, so a replicate costs one covariance and
+two eigendecompositions, not a feature pass. A Fréchet distance between
+Gaussians fitted to N samples is biased upward as N shrinks, and a resample
+holds only ~63 % distinct clips, so the replicates sit above the full-sample
+value and the interval need not contain it: it measures how much the
+distance moves with the choice of clips, for comparing models evaluated on
+the same clips with the same seed (their replicates use the same index
+sets), not an interval around the population FVD.
 """
 
 from __future__ import annotations
@@ -23,6 +35,8 @@ from typing import Any, Callable, Mapping, Optional
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from sva_jax.metrics.bootstrap import CONFIDENCE, bootstrap_statistic_ci
 
 Array = Any
 
@@ -140,14 +154,41 @@ def feature_statistics(features: Array) -> tuple[np.ndarray, np.ndarray]:
     return f.mean(axis=0), np.cov(f, rowvar=False)
 
 
+def _frechet_distance_gram(a: np.ndarray, b: np.ndarray) -> float:
+    """The same distance through the (N, M) cross-Gram matrix, for fewer samples than dimensions.
+
+    With centred, scaled samples X = (a - mean) / sqrt(N-1), Y likewise, S1 = X'X and S2 = Y'Y; the
+    non-zero eigenvalues of S1 S2 are the squared singular values of X Y', so
+    tr((S1 S2)^{1/2}) is the nuclear norm of X Y' and tr(S1) = ||X||_F^2: one
+    (N, M) singular value decomposition instead of two (D, D) eigendecompositions.
+    """
+    x = (a - a.mean(axis=0)) / np.sqrt(len(a) - 1)
+    y = (b - b.mean(axis=0)) / np.sqrt(len(b) - 1)
+    diff = a.mean(axis=0) - b.mean(axis=0)
+    tr_covmean = float(np.sum(np.linalg.svd(x @ y.T, compute_uv=False)))
+    return float(diff @ diff + np.sum(x * x) + np.sum(y * y) - 2.0 * tr_covmean)
+
+
 def frechet_distance(features_a: Array, features_b: Array) -> float:
-    """Fréchet distance between Gaussians fitted to two sets of feature vectors (N,D) and (M,D)."""
-    return frechet_distance_from_stats(*feature_statistics(features_a), *feature_statistics(features_b))
+    """Fréchet distance between Gaussians fitted to two sets of feature vectors (N,D) and (M,D).
+
+    Where both sets have fewer vectors than dimensions (I3D's 400 logits of a
+    few hundred clips) it is computed exactly through their cross-Gram matrix.
+    """
+    a = np.asarray(features_a, np.float64)
+    b = np.asarray(features_b, np.float64)
+    a, b = a.reshape(a.shape[0], -1), b.reshape(b.shape[0], -1)
+    if min(len(a), len(b)) >= 2 and a.shape[1] == b.shape[1] and max(len(a), len(b)) < a.shape[1]:
+        return _frechet_distance_gram(a, b)
+    return frechet_distance_from_stats(*feature_statistics(a), *feature_statistics(b))
 
 
 # ------------------------------------------------------------------------------------- FVD
 
 MAX_FEATURE_DIM = 4096
+
+
+FVD_RESAMPLES = 200  # replicates of a bootstrapped FVD (each one costs two D x D eigendecompositions)
 
 
 def _batched_features(videos: Array, feature_fn: Callable[[Array], Array], batch_size: int) -> np.ndarray:
@@ -181,6 +222,26 @@ def fvd_from_features(real: np.ndarray, generated: np.ndarray, metric: str, extr
         "num_generated": int(generated.shape[0]),
         "feature_dim": int(real.shape[1]),
     }
+
+
+def video_features(videos: Array, feature_fn: Callable[[Array], Array], batch_size: int = 16) -> np.ndarray:
+    """(N, D) float64 features of videos (N, T, H, W, 3) through ``feature_fn``, ``batch_size`` clips a call."""
+    return _batched_features(videos, feature_fn, batch_size)
+
+
+def fvd_interval(real: np.ndarray, generated: np.ndarray, confidence: float = CONFIDENCE,
+                 resamples: int = FVD_RESAMPLES, seed: int = 0) -> tuple[float, float] | None:
+    """Percentile-bootstrap interval of the Fréchet distance over paired clips (see the module doc).
+
+    ``real`` and ``generated`` (N, D) features, row i of each from the same
+    clip pair; None for fewer than two pairs.
+    """
+    real = np.asarray(real, np.float64).reshape(len(real), -1)
+    generated = np.asarray(generated, np.float64).reshape(len(generated), -1)
+    if real.shape != generated.shape:
+        raise ValueError(f"paired features must have one shape, got {real.shape} and {generated.shape}")
+    return bootstrap_statistic_ci(len(real), lambda i: frechet_distance(real[i], generated[i]), confidence,
+                                  resamples, seed)
 
 
 def fvd_surrogate(
