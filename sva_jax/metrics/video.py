@@ -240,8 +240,13 @@ def fvd_interval(real: np.ndarray, generated: np.ndarray, confidence: float = CO
     generated = np.asarray(generated, np.float64).reshape(len(generated), -1)
     if real.shape != generated.shape:
         raise ValueError(f"paired features must have one shape, got {real.shape} and {generated.shape}")
-    return bootstrap_statistic_ci(len(real), lambda i: frechet_distance(real[i], generated[i]), confidence,
-                                  resamples, seed)
+    from threadpoolctl import threadpool_limits
+
+    # Hundreds of Fréchet distances of small matrices: one BLAS thread each is faster, and on a busy 2-core
+    # machine 40x faster (multithreaded: 93 ms for 100 x 64 features, one thread: 2.4 ms).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return bootstrap_statistic_ci(len(real), lambda i: frechet_distance(real[i], generated[i]), confidence,
+                                      resamples, seed)
 
 
 def fvd_surrogate(
