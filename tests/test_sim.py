@@ -82,7 +82,7 @@ def test_impossible_region_names_field(region, field):
         ((Atom("On", ("cube_1",)),), "takes 2 arguments"),
         ((Atom("On", ("cube_1", "ghost_1")),), "not an object or fixture"),
         ((Atom("TurnOn", ("wooden_cabinet_1",)),), "needs a knob"),
-        ((Atom("On", ("cube_1", "akita_black_bowl_1")),), "not a support"),
+        ((Atom("On", ("akita_black_bowl_1", "cube_1")),), "not a support"),
         ((), "at least one predicate"),
     ],
 )
