@@ -1,6 +1,7 @@
 """Demonstrations from the scripted expert, written as one LIBERO-schema HDF5 file per task.
 
     python -m sva_jax.data.generate --suite tiny --demos 50 --out data/tiny
+    python -m sva_jax.data.generate --suite tiny --demos 50 --out data/tiny --embodiment hand
 
 Every task of a scene runs in one vectorized MJX batch (worlds = tasks x
 demos, in chunks of ``--batch`` worlds); an episode is cut at the step where
@@ -14,6 +15,13 @@ that marks each task file ``writing`` before it is written and ``done`` after.
 An existing task file that cannot be read is generated again only if that
 manifest says it is the generator's own unfinished output; any other
 unreadable file raises :class:`DataFolderError` naming it (exit 2 in the CLIs).
+
+``--embodiment hand`` has the floating two-finger hand of :mod:`sva_jax.sim.hand`
+do the same tasks with the same expert: its files (``{task}_hand_demo.hdf5``,
+so they can share a folder with the robot's) are actionless video, holding
+frames, the end-effector track (``obs/ee_pos``, ``obs/ee_pixel``,
+``obs/ee_ori``), rewards, dones and simulator states, but no actions and no
+robot joint or gripper states: what another embodiment's video gives.
 """
 
 from __future__ import annotations
@@ -24,18 +32,18 @@ import os
 import sys
 import time
 import zlib
-from typing import Sequence
+from typing import Literal, Sequence
 
 import jax
 import numpy as np
-import tyro
 from tqdm import tqdm
 
-from sva_jax import io, runtime
+from sva_jax import cli, io, runtime
 from sva_jax.data import hdf5
 from sva_jax.sim import env as env_lib
 from sva_jax.sim import expert as expert_lib
 from sva_jax.sim import rollout
+from sva_jax.sim import scene as scene_lib
 from sva_jax.suite import get_suite, scenes
 
 
@@ -53,6 +61,8 @@ class GenerateConfig:
     image_compression: str | None = "lzf"
     tasks: tuple[str, ...] = ()  # only these tasks of the suite (default: all)
     max_steps: int | None = None  # cap on episode length (default: each task's own limit)
+    # who demonstrates: the Panda (actions kept), or the floating hand (video and EE track only, no actions)
+    embodiment: Literal["panda", "hand"] = "panda"
 
     def check(self) -> None:
         """Flag combinations that cannot work (``generate`` calls it; the CLI turns it into exit 2)."""
@@ -66,10 +76,14 @@ class GenerateConfig:
             raise ValueError(f"--batch must be >= 1 and --max-attempts >= 0, got {self.batch} and {self.max_attempts}")
         if self.max_steps is not None and self.max_steps < 2:
             raise ValueError(f"--max-steps must be >= 2 (a trace needs two steps), got {self.max_steps}")
+        if self.embodiment not in scene_lib.EMBODIMENTS:
+            raise ValueError(f"--embodiment must be one of {scene_lib.EMBODIMENTS}, got {self.embodiment!r}")
 
 
-def task_path(out: str, task_name: str) -> str:
-    return os.path.join(out, f"{task_name}_demo.hdf5")
+def task_path(out: str, task_name: str, embodiment: str = "panda") -> str:
+    """A task's file: ``{task}_demo.hdf5`` (LIBERO's name) for the robot, ``{task}_{embodiment}_demo.hdf5`` else."""
+    suffix = "" if embodiment == "panda" else f"_{embodiment}"
+    return os.path.join(out, f"{task_name}{suffix}_demo.hdf5")
 
 
 MANIFEST = "sva_generate.json"
@@ -117,18 +131,19 @@ def _write_manifest(out: str, files: dict) -> None:
     io.write_json(os.path.join(out, MANIFEST), {"format": MANIFEST_FORMAT, "files": files}, indent=2)
 
 
-def pending(out: str, names: Sequence[str]) -> dict[str, str | None]:
+def pending(out: str, names: Sequence[str], embodiment: str = "panda") -> dict[str, str | None]:
     """Tasks of ``names`` whose file in ``out`` must be (re)generated: {name: None (no file) or why the
     existing file is the generator's own unfinished output}. Raises :class:`DataFolderError` for a file
     that cannot be read and is not (the manifest ``sva_generate.json`` in ``out`` says) such output."""
-    return _pending(out, names, read_manifest(out) if os.path.isdir(out) else None)
+    return _pending(out, names, read_manifest(out) if os.path.isdir(out) else None, embodiment)
 
 
-def _pending(out: str, names: Sequence[str], files: dict | None) -> dict[str, str | None]:
+def _pending(out: str, names: Sequence[str], files: dict | None,
+             embodiment: str = "panda") -> dict[str, str | None]:
     """:func:`pending` with the folder's manifest already read (``files``: None without one)."""
     todo: dict[str, str | None] = {}
     for name in names:
-        path = task_path(out, name)
+        path = task_path(out, name, embodiment)
         if not os.path.exists(path):
             todo[name] = None
             continue
@@ -147,18 +162,21 @@ def _pending(out: str, names: Sequence[str], files: dict | None) -> dict[str, st
     return todo
 
 
-def _episodes_from(traj: dict, final, k: int) -> hdf5.DemoArrays | None:
-    """World ``k`` of a recorded batch, cut at its first success; None if it failed."""
+def _episodes_from(traj: dict, final, k: int, robot: bool = True) -> hdf5.DemoArrays | None:
+    """World ``k`` of a recorded batch, cut at its first success; None if it failed. Without ``robot``
+    (another embodiment's video) the actions and the joint and gripper states are left out."""
     if not bool(final.success[k]):
         return None
     active = np.asarray(traj["active"][:, k])
     length = int(active.sum())  # steps taken before the world froze (it freezes once done)
     obs = {key: np.asarray(v[:length, k]) for key, v in traj["obs"].items()}
+    only_robot = lambda x: x if robot else None
     return hdf5.DemoArrays(
-        images=obs["agentview_rgb"], ee_pos=obs["ee_pos"], actions=np.asarray(traj["actions"][:length, k]),
-        ee_ori=obs["ee_ori"], gripper_states=obs["gripper_states"], joint_states=obs["joint_states"],
-        states=np.asarray(traj["states"][:length, k], np.float64), rewards=np.asarray(traj["rewards"][:length, k]),
-        dones=np.asarray(traj["dones"][:length, k]), ee_pixel=obs["ee_pixel"],
+        images=obs["agentview_rgb"], ee_pos=obs["ee_pos"], actions=only_robot(np.asarray(traj["actions"][:length, k])),
+        ee_ori=obs["ee_ori"], gripper_states=only_robot(obs["gripper_states"]),
+        joint_states=only_robot(obs["joint_states"]), states=np.asarray(traj["states"][:length, k], np.float64),
+        rewards=np.asarray(traj["rewards"][:length, k]), dones=np.asarray(traj["dones"][:length, k]),
+        ee_pixel=obs["ee_pixel"],
     )
 
 
@@ -174,9 +192,10 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
         if unknown:
             raise ValueError(f"--tasks: {unknown} not in suite {cfg.suite!r}; known: {[t.name for t in tasks]}")
         tasks = tuple(t for t in tasks if t.name in cfg.tasks)
+    robot = cfg.embodiment == "panda"
     files = read_manifest(cfg.out) if os.path.isdir(cfg.out) else None
     # Refuses foreign unreadable files before writing anything.
-    redo = _pending(cfg.out, [t.name for t in tasks], files) if todo is None else todo
+    redo = _pending(cfg.out, [t.name for t in tasks], files, cfg.embodiment) if todo is None else todo
     ours = not os.path.isdir(cfg.out) or not os.listdir(cfg.out)
     os.makedirs(cfg.out, exist_ok=True)
     manifest = {} if ours else files
@@ -184,9 +203,9 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
         _write_manifest(cfg.out, manifest)
     for name, problem in redo.items():
         if problem is not None:
-            print(f"{task_path(cfg.out, name)}: unfinished output of an earlier generator run ({problem}); "
+            print(f"{task_path(cfg.out, name, cfg.embodiment)}: unfinished output of an earlier generator run ({problem}); "
                   "generating it again", file=sys.stderr)
-    report: dict = {"suite": cfg.suite, "tasks": {}, "frames": 0, "demos": 0, "seconds": 0.0}
+    report: dict = {"suite": cfg.suite, "embodiment": cfg.embodiment, "tasks": {}, "frames": 0, "demos": 0, "seconds": 0.0}
     t_start = time.perf_counter()
     for scene_name, scene_tasks in scenes(tasks).items():
         todo = [t for t in scene_tasks if t.name in redo]
@@ -195,7 +214,8 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
                 report["tasks"][t.name] = {"skipped": "complete file exists"}
         if not todo:
             continue
-        env = env_lib.TabletopEnv(scene_tasks, env_lib.EnvConfig(image_size=(cfg.image_size,) * 2, image_obs=True))
+        env = env_lib.TabletopEnv(scene_tasks, env_lib.EnvConfig(image_size=(cfg.image_size,) * 2, image_obs=True,
+                                                                 embodiment=cfg.embodiment))
         max_steps = cfg.max_steps or max(t.max_steps for t in todo)
 
         @jax.jit
@@ -207,6 +227,8 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
         kept: dict[str, list[hdf5.DemoArrays]] = {t.name: [] for t in todo}
         failed = {t.name: 0 for t in todo}
         key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), zlib.crc32(scene_name.encode()) % (2**31))
+        if not robot:  # other initial states than the robot's demos of the same seed
+            key = jax.random.fold_in(key, zlib.crc32(cfg.embodiment.encode()) % (2**31))
         bar = tqdm(total=cfg.demos * len(todo), desc=f"{scene_name} demos", unit="demo", file=sys.stderr)
         for attempt in range(1 + cfg.max_attempts):
             need = [(t.name, cfg.demos - len(kept[t.name])) for t in todo if len(kept[t.name]) < cfg.demos]
@@ -225,7 +247,7 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
                     name = env.tasks[tid].name
                     if len(kept[name]) >= cfg.demos:
                         continue
-                    ep = _episodes_from(traj, final, k)
+                    ep = _episodes_from(traj, final, k, robot)
                     if ep is None:
                         failed[name] += 1
                     else:
@@ -240,13 +262,13 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
             n = len(eps)
             attrs = hdf5.DatasetAttrs(
                 language=t.language, task_name=t.name, camera=env.camera_static(),
-                actionless=cfg.actionless,
-                env_metadata={"suite": cfg.suite, "scene": scene_name, "image_size": cfg.image_size,
-                              "control_hz": 20, "substeps": env.config.physics.substeps,
+                actionless=cfg.actionless or not robot,
+                env_metadata={"suite": cfg.suite, "scene": scene_name, "embodiment": cfg.embodiment,
+                              "image_size": cfg.image_size, "control_hz": 20, "substeps": env.config.physics.substeps,
                               "timestep": env.config.physics.timestep, "max_steps": t.max_steps},
             )
             masks = {"train": list(range(n - cfg.valid)), "valid": list(range(n - cfg.valid, n))}
-            path = task_path(cfg.out, t.name)
+            path = task_path(cfg.out, t.name, cfg.embodiment)
             if manifest is not None:
                 manifest[os.path.basename(path)] = "writing"
                 _write_manifest(cfg.out, manifest)
@@ -254,7 +276,7 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
             if manifest is not None:
                 manifest[os.path.basename(path)] = "done"
                 _write_manifest(cfg.out, manifest)
-            frames = int(sum(len(e.actions) for e in eps))
+            frames = int(sum(len(e.images) for e in eps))
             report["tasks"][t.name] = {"kept": n, "failed": failed[t.name], "frames": frames}
             if redo[t.name] is not None:
                 report["tasks"][t.name]["regenerated"] = redo[t.name]
@@ -269,8 +291,8 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
 
 def main(argv: Sequence[str] | None = None) -> None:
     runtime.configure()
+    cfg = cli.parse(GenerateConfig, argv, prog="python -m sva_jax.data.generate")  # a bad flag: one error line, exit 2
     try:
-        cfg = tyro.cli(GenerateConfig, args=argv, prog="python -m sva_jax.data.generate")
         cfg.check()
         tasks = get_suite(cfg.suite)
     except (ValueError, KeyError) as err:  # GenerateConfig.check, unknown suite

@@ -24,6 +24,7 @@ from mujoco import mjx
 from sva_jax.sim import camera as camera_lib
 from sva_jax.sim import control as control_lib
 from sva_jax.sim import geometry
+from sva_jax.sim import hand as hand_lib
 from sva_jax.sim import predicates
 from sva_jax.sim import scene as scene_lib
 from sva_jax.suite import categories
@@ -40,6 +41,7 @@ class EnvConfig:
     physics: scene_lib.PhysicsConfig = scene_lib.PhysicsConfig()
     control: control_lib.ControlConfig = control_lib.ControlConfig()
     shadows: bool = True
+    embodiment: str = "panda"  # who acts: the Panda, or "hand" (sva_jax.sim.hand; same actions, no arm)
 
 
 @jax.tree_util.register_dataclass
@@ -76,7 +78,7 @@ class TabletopEnv:
     def __init__(self, tasks: Sequence[Task], config: EnvConfig = EnvConfig()):
         self.config = config
         self.tasks = tuple(tasks)
-        self.scene = scene_lib.build_scene(self.tasks, config.physics, config.image_size)
+        self.scene = scene_lib.build_scene(self.tasks, config.physics, config.image_size, config.embodiment)
         self.mj_model = self.scene.mj_model
         self.mjx_model = mjx.put_model(self.mj_model)
         self.arm = control_lib.ArmIndex.from_scene(self.scene)
@@ -177,7 +179,10 @@ class TabletopEnv:
 
     def physics_step(self, data, action: Array):
         """One control step: IK to actuator targets, then the physics substeps."""
-        ctrl = control_lib.action_to_ctrl(self.arm, self.config.control, data, action)
+        if self.scene.embodiment == "hand":
+            ctrl = hand_lib.action_to_ctrl(self.arm, self.config.control, data, action)
+        else:
+            ctrl = control_lib.action_to_ctrl(self.arm, self.config.control, data, action)
         data = data.replace(ctrl=ctrl)
         return jax.lax.fori_loop(0, self.config.physics.substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
 

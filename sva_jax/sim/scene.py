@@ -3,7 +3,8 @@
 The model holds a table, the union of the scene's objects and fixtures (the
 category proxies of :mod:`sva_jax.suite.categories`), a 7-DoF arm with the
 Franka Panda's published kinematics and joint limits (capsule links), a
-parallel-jaw gripper, and LIBERO's agentview camera.
+parallel-jaw gripper (or, for another embodiment's video, the floating
+two-finger hand of :mod:`sva_jax.sim.hand`), and LIBERO's agentview camera.
 
 Contacts are filtered with contype/conaffinity bits so that MJX only tests
 pairs that matter (MJX evaluates every candidate pair every step):
@@ -64,6 +65,10 @@ ARM_DAMPING = (80.0, 80.0, 80.0, 80.0, 40.0, 40.0, 40.0)
 ARM_COLOR = (0.95, 0.95, 0.95, 1.0)
 JOINT_COLOR = (0.25, 0.25, 0.28, 1.0)
 
+# Who acts in a scene: the Panda (the robot, with actions), or a floating two-finger hand
+# (sva_jax.sim.hand: another embodiment's actionless video).
+EMBODIMENTS = ("panda", "hand")
+
 STATIC, FINGER, OBJECT, MOVING, SHELL = 1, 2, 4, 8, 16
 CONAFFINITY = {STATIC: FINGER | OBJECT, FINGER: 0, OBJECT: STATIC | FINGER, MOVING: FINGER, SHELL: FINGER}
 
@@ -103,18 +108,19 @@ class Scene:
     mj_model: mujoco.MjModel
     physics: PhysicsConfig
     entities: dict[str, EntityIndex]
-    arm_qpos_adr: np.ndarray  # (7,)
-    arm_dof_adr: np.ndarray  # (7,)
+    arm_qpos_adr: np.ndarray  # (7,) Panda joints; (4,) the hand's x, y, z, yaw
+    arm_dof_adr: np.ndarray  # (7,) Panda joints; (4,) the hand's x, y, z, yaw
     finger_qpos_adr: np.ndarray  # (2,)
-    arm_actuators: np.ndarray  # (7,)
+    arm_actuators: np.ndarray  # (7,) Panda joints; (4,) the hand's x, y, z, yaw
     finger_actuators: np.ndarray  # (2,)
     ee_site: int
     hand_body: int
     camera_id: int
     home_qpos: np.ndarray  # (nq,) robot at home, objects at their region centres
-    joint_low: np.ndarray  # (7,)
-    joint_high: np.ndarray  # (7,)
+    joint_low: np.ndarray  # (7,) Panda joints; (4,) the hand's x, y, z, yaw
+    joint_high: np.ndarray  # (7,) Panda joints; (4,) the hand's x, y, z, yaw
     tasks: tuple[Task, ...]
+    embodiment: str = "panda"  # who acts in the scene: one of EMBODIMENTS
 
     @property
     def object_names(self) -> list[str]:
@@ -250,10 +256,22 @@ def _build_arm(spec: mujoco.MjSpec) -> None:
         g.friction = [1.5, 0.005, 0.0001]
 
 
-def build_scene(tasks: Sequence[Task], physics: PhysicsConfig = PhysicsConfig(), image_size: tuple[int, int] = (128, 128)) -> Scene:
-    """Compile the MuJoCo model shared by ``tasks`` (all of one scene)."""
+def _add_arm_actuators(spec: mujoco.MjSpec) -> None:
+    for i in range(7):
+        act = spec.add_actuator(name=f"act_joint{i + 1}", target=f"joint{i + 1}", trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act.set_to_position(kp=ARM_KP[i], kv=ARM_DAMPING[i])
+        act.ctrlrange = list(PANDA_LINKS[i][3])
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+
+
+def build_scene(tasks: Sequence[Task], physics: PhysicsConfig = PhysicsConfig(), image_size: tuple[int, int] = (128, 128),
+                embodiment: str = "panda") -> Scene:
+    """Compile the MuJoCo model shared by ``tasks`` (all of one scene), with the Panda or another
+    embodiment of :data:`EMBODIMENTS` (``"hand"``: :mod:`sva_jax.sim.hand`)."""
     if not tasks:
         raise ValueError("build_scene needs at least one task")
+    if embodiment not in EMBODIMENTS:
+        raise ValueError(f"unknown embodiment {embodiment!r}; choose one of {EMBODIMENTS}")
     scene_name = tasks[0].scene
     entities = _union_entities(scene_name, tasks)
 
@@ -286,7 +304,12 @@ def build_scene(tasks: Sequence[Task], physics: PhysicsConfig = PhysicsConfig(),
     plane.contype, plane.conaffinity = STATIC, CONAFFINITY[STATIC]
     wb.add_camera(name="agentview", pos=list(camera_lib.AGENTVIEW_POS), quat=list(camera_lib.AGENTVIEW_QUAT),
                   fovy=camera_lib.AGENTVIEW_FOVY)
-    _build_arm(spec)
+    if embodiment == "panda":
+        _build_arm(spec)
+    else:
+        from sva_jax.sim import hand as hand_lib  # it builds on this module's constants
+
+        hand_lib.build(spec)
 
     park_slot = 0
     for e in entities:
@@ -322,11 +345,8 @@ def build_scene(tasks: Sequence[Task], physics: PhysicsConfig = PhysicsConfig(),
                 g.mass = cat.mass / len(geoms)
 
     _add_goal_pairs(spec, tasks)
-    for i in range(7):
-        act = spec.add_actuator(name=f"act_joint{i + 1}", target=f"joint{i + 1}", trntype=mujoco.mjtTrn.mjTRN_JOINT)
-        act.set_to_position(kp=ARM_KP[i], kv=ARM_DAMPING[i])
-        act.ctrlrange = list(PANDA_LINKS[i][3])
-        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    if embodiment == "panda":
+        _add_arm_actuators(spec)
     for side in ("left", "right"):
         act = spec.add_actuator(name=f"act_{side}_finger", target=f"{side}_finger_joint", trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=400.0, kv=20.0)
@@ -336,10 +356,10 @@ def build_scene(tasks: Sequence[Task], physics: PhysicsConfig = PhysicsConfig(),
         act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
 
     mj_model = spec.compile()
-    return _index(scene_name, mj_model, physics, entities, tuple(tasks))
+    return _index(scene_name, mj_model, physics, entities, tuple(tasks), embodiment)
 
 
-def _index(name, m: mujoco.MjModel, physics, entities: list[Entity], tasks) -> Scene:
+def _index(name, m: mujoco.MjModel, physics, entities: list[Entity], tasks, embodiment: str = "panda") -> Scene:
     def jid(n):
         return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
 
@@ -370,7 +390,13 @@ def _index(name, m: mujoco.MjModel, physics, entities: list[Entity], tasks) -> S
                           handle_site=sid(f"{e.name}_handle"), pivot_site=sid(f"{e.name}_pivot"))
             table[e.name] = EntityIndex(e.name, e.category, False, body, sid(f"{e.name}_site"),
                                         geoms=geoms + moving_geoms, **kw)
-    arm_j = [jid(f"joint{i + 1}") for i in range(7)]
+    if embodiment == "panda":
+        joint_names, actuator_names = [f"joint{i + 1}" for i in range(7)], [f"act_joint{i + 1}" for i in range(7)]
+    else:
+        from sva_jax.sim import hand as hand_lib
+
+        joint_names, actuator_names = list(hand_lib.JOINTS), list(hand_lib.ACTUATORS)
+    arm_j = [jid(n) for n in joint_names]
     fin_j = [jid("left_finger_joint"), jid("right_finger_joint")]
     act = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n)
     scene = Scene(
@@ -378,14 +404,17 @@ def _index(name, m: mujoco.MjModel, physics, entities: list[Entity], tasks) -> S
         arm_qpos_adr=np.array([m.jnt_qposadr[j] for j in arm_j]),
         arm_dof_adr=np.array([m.jnt_dofadr[j] for j in arm_j]),
         finger_qpos_adr=np.array([m.jnt_qposadr[j] for j in fin_j]),
-        arm_actuators=np.array([act(f"act_joint{i + 1}") for i in range(7)]),
+        arm_actuators=np.array([act(n) for n in actuator_names]),
         finger_actuators=np.array([act("act_left_finger"), act("act_right_finger")]),
         ee_site=sid("ee"), hand_body=bid("hand"),
         camera_id=mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "agentview"),
         home_qpos=np.array(m.qpos0), joint_low=np.array([m.jnt_range[j][0] for j in arm_j]),
-        joint_high=np.array([m.jnt_range[j][1] for j in arm_j]), tasks=tasks,
+        joint_high=np.array([m.jnt_range[j][1] for j in arm_j]), tasks=tasks, embodiment=embodiment,
     )
-    scene.home_qpos = _home_qpos(scene)
+    if embodiment == "panda":
+        scene.home_qpos = _home_qpos(scene)
+    else:  # the hand's mount is at HOME_EE: its Cartesian joints at zero are home
+        scene.home_qpos[scene.finger_qpos_adr] = FINGER_MAX
     return scene
 
 
