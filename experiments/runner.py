@@ -80,6 +80,7 @@ def variant_key(cfg: TrainConfig) -> str:
         parts.append("excluded")
     if d.extra_video:
         parts.append(f"video{len(d.extra_video)}")
+    parts += [f"{e}video" for e in d.embodiment_video]
     return "-".join(parts)
 
 

@@ -54,6 +54,9 @@ class DataConfig:
     actionless_tasks: tuple[str, ...] = ()  # tasks (or whole suites, e.g. libero90) used as video only (LIBERO-90's role)
     exclude_tasks: tuple[str, ...] = ()  # tasks (or suites) not trained on at all (unseen-task experiments)
     extra_video: tuple[str, ...] = ()  # more HDF5 files used as actionless video (e.g. another embodiment)
+    # other embodiments (sva_jax.sim.scene.EMBODIMENTS, e.g. "hand") whose scripted video of the trained tasks is
+    # generated with the robot's demos and used as actionless video, like extra_video
+    embodiment_video: tuple[str, ...] = ()
     history: int = 4  # h' frames
     future: int = 4  # h frames
     stride: int = 4  # control steps between frames

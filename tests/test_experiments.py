@@ -8,7 +8,9 @@ import pytest
 
 from experiments import run as run_cli
 from experiments.runner import UNSEEN_TASKS, ExperimentConfig, run
+from sva_jax.data import hdf5
 from sva_jax.logging import read_mcap
+from sva_jax.suite import task_names
 from sva_jax.train import checkpoint, programs
 
 UNSEEN = UNSEEN_TASKS["tiny"]
@@ -92,10 +94,27 @@ def test_experiments_share_identical_runs_and_change_only_their_factor(cfg):
 
     fake.trained.clear()
     rows = run(cfg, run_cli.EXPERIMENTS["actionless"], fake.train, fake.eval)
-    (robot_only, files), = fake.trained  # with_actionless is the same SVA again; extra video needs a file
+    (robot_only, files), (other, other_files) = fake.trained  # with_actionless is the same SVA again
     assert set(robot_only.data.exclude_tasks) == set(UNSEEN) and robot_only.data.actionless_tasks == ()
     assert not {_base_name(p) for p in files.all} & set(UNSEEN)  # nothing of the unseen tasks at all
-    assert rows[2] == {"variant": "with_extra_video", "skipped": rows[2]["skipped"]} and "--extra-video" in rows[2]["skipped"]
+    # The third row: by default the simulated hand's video of every task, as video only, on top of with_actionless.
+    assert other.data.embodiment_video == ("hand",) and set(other.data.actionless_tasks) == set(UNSEEN)
+    hand = {_base_name(p) for p in other_files.video if p.endswith("_hand_demo.hdf5")}
+    assert hand == {f"{t}_hand" for t in task_names("tiny", ("tiny",))}
+    assert not {_base_name(p) for p in other_files.robot} & (hand | set(UNSEEN))
+    assert [r["variant"] for r in rows] == ["robot_videos_only", "with_actionless", "with_extra_video"]
+    assert rows[2]["run"] == "sva-channel-variable-actionless-handvideo"
+
+
+def test_actionless_third_row_takes_extra_video_files_instead(cfg, tmp_path):
+    video = tmp_path / "hands.hdf5"
+    hdf5.write_episodes(video, [hdf5.synthetic_episode(12, (16, 16))], hdf5.DatasetAttrs("a task", "a_task", actionless=True))
+    fake = StandIns()
+    cfg = dataclasses.replace(cfg, variants=("with_extra_video",), extra_video=(str(video),))
+    rows = run(cfg, run_cli.EXPERIMENTS["actionless"], fake.train, fake.eval)
+    (other, files), = fake.trained
+    assert other.data.embodiment_video == () and files.video[-1] == str(video)
+    assert rows[0]["run"] == "sva-channel-variable-actionless-video1"
 
 
 def test_bad_requests_exit_2_before_any_work(cfg, tmp_path, capsys):

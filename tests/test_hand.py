@@ -1,6 +1,7 @@
 """The second embodiment (a floating two-finger hand): its scene, its look, its expert demos as actionless video."""
 
 import contextlib
+import dataclasses
 import io
 import json
 import os
@@ -123,8 +124,8 @@ def test_hand_frame_looks_unlike_the_panda():
     arm_only = mask_p & ~mask_h
     assert np.abs(rgb_p[arm_only] - rgb_h[arm_only]).sum(-1).mean() > 60
     # The hand's pixels are skin / sleeve coloured, unlike the Panda's white and grey.
-    r, g, b = rgb_h[mask_h].mean(0)
-    pr, pg, pb = rgb_p[mask_p].mean(0)
+    r, _, b = rgb_h[mask_h].mean(0)
+    pr, _, pb = rgb_p[mask_p].mean(0)
     assert abs(r - b) > 40 and abs(pr - pb) < 15
 
 
@@ -182,7 +183,8 @@ def test_hand_files_are_actionless_video_with_ee_tracks(hand_files, hand_scene):
 
 @pytest.mark.slow
 def test_hand_expert_solves_the_task(hand_files, hand_scene):
-    report = json.load(open(os.path.join(hand_files, "generate_report.json")))
+    with open(os.path.join(hand_files, "generate_report.json")) as f:
+        report = json.load(f)
     assert report["embodiment"] == "hand" and report["tasks"][TASK]["kept"] == 2 and report["tasks"][TASK]["failed"] == 0
     drawer = hand_scene.entities["wooden_cabinet_1"].qpos_adr
     with hdf5.read_dataset(generate.task_path(hand_files, TASK, "hand")) as ds:
@@ -208,3 +210,29 @@ def test_bad_embodiment_is_one_error_line(tmp_path, capsys):
     with pytest.raises(ValueError, match="unknown embodiment 'robot'"):
         scene_lib.build_scene(get_suite("tiny"), embodiment="robot")
 
+
+def test_training_generates_the_hands_video_of_the_trained_tasks(tmp_path, monkeypatch):
+    from sva_jax import config as config_lib
+    from sva_jax.train import programs, trainer
+
+    base = config_lib.preset("tiny")
+    data = dataclasses.replace(base.data, data_dir=str(tmp_path), exclude_tasks=(TASK,), embodiment_video=("hand",))
+    cfg = dataclasses.replace(base, data=data)
+    names = [t.name for t in get_suite("tiny")]
+    for name in names:  # the robot's demos are there already
+        hdf5.write_episodes(generate.task_path(str(tmp_path), name), [hdf5.synthetic_episode(12, (16, 16))],
+                            hdf5.DatasetAttrs(name, name))
+    asked = []
+    monkeypatch.setattr(generate, "generate", lambda gcfg, todo=None: asked.append((gcfg, todo)))
+    trainer.ensure_dataset(cfg)
+    ((gen, todo),) = asked
+    trained = tuple(n for n in names if n != TASK)
+    assert gen.embodiment == "hand" and gen.tasks == trained and gen.out == str(tmp_path)
+    assert todo == dict.fromkeys(trained)  # the trainer's survey: no hand file there yet
+    assert (gen.demos, gen.valid, gen.image_size) == (data.demos, data.valid, data.image_size)
+    files = programs.data_files(cfg)
+    assert files.video == tuple(generate.task_path(str(tmp_path), n, "hand") for n in trained)
+    assert files.robot == tuple(generate.task_path(str(tmp_path), n) for n in trained)
+    for bad in (("panda",), ("robot",)):
+        with pytest.raises(ValueError, match="data.embodiment_video"):
+            programs.data_files(dataclasses.replace(cfg, data=dataclasses.replace(data, embodiment_video=bad)))

@@ -32,6 +32,7 @@ from sva_jax.data.loader import Source
 from sva_jax.models import families
 from sva_jax.models import vae as vae_lib
 from sva_jax.models.text import TextEncoder
+from sva_jax.sim.scene import EMBODIMENTS
 from sva_jax.suite import get_suite, task_names
 
 Array = Any
@@ -62,18 +63,29 @@ def task_file(cfg: TrainConfig, task: str) -> str:
     return generate_lib.task_path(cfg.data.resolved_dir(), task)
 
 
+def trained_tasks(cfg: TrainConfig) -> list[str]:
+    """The suite's tasks less ``data.exclude_tasks``, in suite order."""
+    excluded = _expand(cfg, "exclude_tasks")
+    return [t.name for t in get_suite(cfg.data.suite) if t.name not in excluded]
+
+
 def data_files(cfg: TrainConfig) -> DataFiles:
     """Robot files (actions train the policy) and video files: ``data.actionless_tasks`` (a task or a
-    whole suite, e.g. "libero90" in the ``libero`` suite) plus ``data.extra_video``; ``data.exclude_tasks``
-    are left out entirely."""
+    whole suite, e.g. "libero90" in the ``libero`` suite) plus ``data.extra_video`` and the
+    ``data.embodiment_video`` files of every trained task; ``data.exclude_tasks`` are left out entirely."""
+    bad = [e for e in cfg.data.embodiment_video if e == "panda" or e not in EMBODIMENTS]
+    if bad:
+        raise ValueError(f"data.embodiment_video: {bad} are not other embodiments; "
+                         f"choose from {[e for e in EMBODIMENTS if e != 'panda']}")
     d = cfg.data
-    excluded, actionless = _expand(cfg, "exclude_tasks"), _expand(cfg, "actionless_tasks")
-    names = [t.name for t in get_suite(d.suite) if t.name not in excluded]
+    actionless = _expand(cfg, "actionless_tasks")
+    names = trained_tasks(cfg)
     if not [n for n in names if n not in actionless]:
         raise ValueError(f"data.actionless_tasks / data.exclude_tasks leave no task of suite {d.suite!r} with "
                          "actions; the finetune stage needs tasks with actions")
     robot = tuple(task_file(cfg, n) for n in names if n not in actionless)
     video = tuple(task_file(cfg, n) for n in names if n in actionless) + tuple(d.extra_video)
+    video += tuple(generate_lib.task_path(d.resolved_dir(), n, e) for e in d.embodiment_video for n in names)
     return DataFiles(robot, video)
 
 

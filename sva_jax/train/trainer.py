@@ -95,8 +95,10 @@ def step_flops(step: Callable, *args) -> float | None:
 def ensure_dataset(cfg: TrainConfig) -> None:
     """Generate the suite's demos with the scripted expert where a task's file is missing or is the
     generator's own unfinished output (excluded tasks too: evaluation reads their held-out demos); any
-    other unreadable file raises generate.DataFolderError. Process 0 writes; every process waits for it."""
+    other unreadable file raises generate.DataFolderError. Process 0 writes; every process waits for it.
+    Then the same for the ``data.embodiment_video`` files (another embodiment's video of the trained tasks)."""
     d = cfg.data
+    programs.data_files(cfg)  # refuses bad data fields before anything is generated
     todo = generate_lib.pending(d.resolved_dir(), [t.name for t in get_suite(d.suite)])
     if todo:
         missing = [p for p in d.extra_video if not os.path.exists(p)]
@@ -108,6 +110,16 @@ def ensure_dataset(cfg: TrainConfig) -> None:
                 suite=d.suite, demos=d.demos, valid=d.valid, out=d.resolved_dir(), image_size=d.image_size,
                 seed=cfg.seed, max_steps=d.max_episode_steps,
             ), todo=todo)
+    trained = tuple(programs.trained_tasks(cfg))
+    for embodiment in d.embodiment_video:
+        todo = generate_lib.pending(d.resolved_dir(), trained, embodiment)
+        if todo:
+            print(f"generating {embodiment!r} video of {len(trained)} tasks in {d.resolved_dir()}", file=sys.stderr)
+            if jax.process_index() == 0:
+                generate_lib.generate(generate_lib.GenerateConfig(
+                    suite=d.suite, demos=d.demos, valid=d.valid, out=d.resolved_dir(), image_size=d.image_size,
+                    seed=cfg.seed, max_steps=d.max_episode_steps, tasks=trained, embodiment=embodiment,
+                ), todo=todo)
     sharding.sync_hosts("dataset ready")
 
 
