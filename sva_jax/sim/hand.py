@@ -22,15 +22,23 @@ action moves the Cartesian joints directly (position delta, and the world-z
 part of the rotation delta: the hand has no roll or pitch joint, it always
 points down as the expert keeps it). Every visible part of the hand is
 visual only (no contacts), as the Panda's links are.
+
+    python -m sva_jax.sim.hand --out docs/hand_embodiment.png
+
+renders one agentview frame of the hand part-way through a task (:func:`snapshot`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Any
+import sys
+from typing import Any, Sequence
 
+import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 
 from sva_jax.sim import control as control_lib
 from sva_jax.sim import scene as scene_lib
@@ -123,3 +131,62 @@ def action_to_ctrl(arm: control_lib.ArmIndex, cfg: control_lib.ControlConfig, da
     ctrl = jnp.zeros(arm.nu, dtype=data.qpos.dtype)
     ctrl = ctrl.at[arm.arm_actuators].set(joint_targets(arm, cfg, data, action))
     return ctrl.at[arm.finger_actuators].set(control_lib.gripper_target(action))
+
+
+@dataclasses.dataclass(frozen=True)
+class SnapshotConfig:
+    """One agentview frame of the hand carrying out a task with the scripted expert."""
+
+    out: str = "docs/hand_embodiment.png"
+    suite: str = "tiny"
+    task: str = "put_the_black_bowl_on_the_plate"
+    steps: int = 18  # expert control steps before the frame (18: the bowl just lifted)
+    image_size: int = 128
+    seed: int = 0
+
+
+def snapshot(cfg: SnapshotConfig) -> np.ndarray:
+    """The frame (H, W, 3) uint8 after ``cfg.steps`` expert steps of ``cfg.task`` from a reset with ``cfg.seed``."""
+    from sva_jax.sim import env as env_lib
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import rollout
+    from sva_jax.suite import get_suite, scenes
+
+    tasks = get_suite(cfg.suite)
+    task = next((t for t in tasks if t.name == cfg.task), None)
+    if task is None:
+        raise ValueError(f"--task: {cfg.task!r} not in suite {cfg.suite!r}; known: {[t.name for t in tasks]}")
+    env = env_lib.TabletopEnv(scenes(tasks)[task.scene],
+                              env_lib.EnvConfig(image_size=(cfg.image_size,) * 2, embodiment="hand"))
+    ids = [env.task_index(task.name)]
+
+    @jax.jit
+    def run(keys, tb, plans):
+        final, _, _ = rollout.scan_expert(env, jax.vmap(env.reset)(keys, tb), plans, cfg.steps, record=False)
+        return jax.vmap(env.render)(final.data)[0]
+
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), 1)
+    return np.asarray(run(keys, env.task_batch(ids), expert_lib.plan_batch(env, ids)))
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    import cv2
+
+    from sva_jax import cli, io, runtime
+
+    runtime.configure()
+    cfg = cli.parse(SnapshotConfig, argv, prog="python -m sva_jax.sim.hand")
+    try:
+        rgb = snapshot(cfg)
+    except (ValueError, KeyError) as err:  # unknown task, unknown suite
+        print(f"error: {err.args[0] if isinstance(err, KeyError) else err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RuntimeError("cv2.imencode(.png) failed")
+    io.write_bytes(cfg.out, png.tobytes())
+    print(f"wrote {cfg.out} ({rgb.shape[1]}x{rgb.shape[0]}, {cfg.task}, step {cfg.steps})")
+
+
+if __name__ == "__main__":
+    main()
