@@ -164,3 +164,18 @@ def test_beyond_windows_extend_past_the_prediction_and_are_shared_by_variants(he
     assert all(w.trace_span[1] > last(w) for w in some.windows)
     assert openloop.sample_windows(paths, spec, 5, 0, stats, window_traces="beyond").digest == some.digest
     assert openloop.sample_windows(paths, spec, 5, 1, stats, window_traces="beyond").digest != some.digest
+
+
+def test_paired_open_loop_difference_matches_windows_and_weights():
+    from experiments.open_loop import paired_difference
+
+    def w(t, mse, steps=8, demo="demo_0"):
+        return {"file": "f.hdf5", "demo": demo, "t": t, "trace_span": [0, 4], "action_mse": mse, "action_steps": steps}
+
+    a = [w(0, 0.5), w(4, 0.3, steps=4), w(8, 0.2), w(0, 0.9, demo="demo_1")]
+    b = [w(0, 0.4), w(4, 0.1, steps=4), w(8, 0.1)]  # demo_1's window was not scored for B
+    d = paired_difference(a, b)
+    assert d["windows"] == 3
+    np.testing.assert_allclose(d["mean"], (8 * -0.1 + 4 * -0.2 + 8 * -0.1) / 20)
+    assert d["ci"][0] <= d["mean"] <= d["ci"][1] < 0  # B is lower on every shared window
+    assert paired_difference(a[:1], b) is None  # one shared window: no interval
