@@ -67,9 +67,15 @@ def test_to_task_cabinet_yaw_joint_init_and_top_side():
     cab = t.entity("wooden_cabinet_1")
     # LIBERO turns its cabinet by pi to face the robot; our proxy faces the robot at yaw 0.
     np.testing.assert_allclose(cab.region.yaw, (0.0, 0.0), atol=1e-12)
-    joint = categories.FIXTURES["wooden_cabinet"].joint
-    assert joint.on_threshold <= cab.joint_init <= joint.range[1]  # (Open wooden_cabinet_1_top_region)
-    assert t.goal == (Atom("Close", ("wooden_cabinet_1",)), Atom("On", ("akita_black_bowl_1", "wooden_cabinet_1")))
+    # Its three drawers are entities of their own, named like LIBERO's regions, where the cabinet stands.
+    drawers = [f"wooden_cabinet_1_{level}_region" for level in ("top", "middle", "bottom")]
+    assert [e.name for e in t.fixtures] == ["wooden_cabinet_1", *drawers]
+    assert all(t.entity(n).region == cab.region and categories.is_part(t.entity(n).category) for n in drawers)
+    top = t.entity(drawers[0])
+    joint = categories.FIXTURES[top.category].joint
+    assert joint.on_threshold <= top.joint_init <= joint.range[1]  # (Open wooden_cabinet_1_top_region)
+    assert t.entity(drawers[2]).joint_init is None and cab.joint_init is None
+    assert t.goal == (Atom("Close", (drawers[0],)), Atom("On", ("akita_black_bowl_1", "wooden_cabinet_1")))
     # LIBERO's white cabinet already faces the robot at yaw 0 (its files leave it at 0).
     white = bddl.to_task(bddl.parse(_bundled("libero90", "KITCHEN_SCENE5_close_the_top_drawer_of_the_cabinet.bddl")))
     np.testing.assert_allclose(white.entity("white_cabinet_1").region.yaw, (0.0, 0.0), atol=1e-12)
@@ -124,16 +130,10 @@ def test_unbalanced_parenthesis(tmp_path):
          "(Open microwave_1): microwave_1 has no articulation in our proxy"),
         ("libero90", "KITCHEN_SCENE7_put_the_white_bowl_on_the_plate.bddl", ":init",
          "(On white_bowl_1 microwave_1_top_side): only placements on the table"),
-        ("libero10", "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy.bddl", ":goal",
-         "desk_caddy_1_back_contain_region: the desk caddy proxy is a solid block: its compartments are not modelled"),
-        ("libero90", "KITCHEN_SCENE1_open_the_bottom_drawer_of_the_cabinet.bddl", ":goal",
-         "wooden_cabinet_1_bottom_region: the cabinet proxy has one drawer"),
-        ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl", ":init",
-         "white_cabinet_1_bottom_region: the cabinet proxy has one drawer"),
+        ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl", ":goal",
+         "wine_rack_1_top_region: the wine rack proxy is a solid block: its bottle slots are not modelled"),
         ("libero90", "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_under_the_cabinet_shelf.bddl", ":goal",
          "wooden_two_layer_shelf_1_bottom_region: the shelf proxy is a solid block"),
-        ("libero90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it.bddl", ":goal",
-         "putting things in a drawer is not modelled"),
     ],
 )
 def test_unsupported_file_names_reason(suite, name, field, reason):
@@ -245,6 +245,111 @@ def test_stack_is_built_bottom_first_and_bowls_support():
     assert bool(predicates.atom_values(goal, d)[0])  # on the lower bowl's top
     d = _forward(sc, {"akita_black_bowl_2": (0.0, 0.0, z0), "akita_black_bowl_1": (0.1, 0.0, z0)})
     assert not bool(predicates.atom_values(goal, d)[0])  # beside it
+
+
+BOTTOM_DRAWER = "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it.bddl"
+
+
+def test_drawer_holds_what_is_put_in_it_and_opens_on_its_own():
+    """A cabinet's drawer: In is tested in its moving box (so a closed drawer carries what it holds),
+    each drawer has its own joint, what goes In is paired with the drawer's box, and the expert drops
+    into the open drawer's front part and pushes it shut from its (wider) initial opening."""
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates
+
+    t = bddl.to_task(bddl.parse(_bundled("libero10", BOTTOM_DRAWER)))
+    drawer = "white_cabinet_1_bottom_region"
+    assert t.goal == (Atom("Close", (drawer,)), Atom("In", ("akita_black_bowl_1", drawer)))
+    assert t.entity(drawer).joint_init == pytest.approx(0.14)  # (Open white_cabinet_1_bottom_region)
+    sc = scene_lib.build_scene([t])
+    m, e = sc.mj_model, sc.entities[drawer]
+    others = [sc.entities[f"white_cabinet_1_{lv}_region"] for lv in ("top", "middle")]
+    assert len({e.qpos_adr, *(o.qpos_adr for o in others)}) == 3  # three joints
+    geom = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+    pairs = {frozenset((int(a), int(b))) for a, b in zip(m.pair_geom1, m.pair_geom2)}
+    floor = next(k for k, p in enumerate(categories.FIXTURES[t.entity(drawer).category].joint.moving_parts) if p.pairs_only)
+    assert frozenset((geom("akita_black_bowl_1_geom0"), geom(f"{drawer}_moving{floor}"))) in pairs
+    goal = predicates.goal_arrays(sc, t)
+    bowl = categories.OBJECTS["akita_black_bowl"]
+
+    def values(opening, dx=0.0, dz=0.0, drop_at=0.14):
+        d = mujoco.MjData(m)
+        d.qpos[:] = sc.home_qpos
+        d.qpos[e.qpos_adr] = drop_at
+        mujoco.mj_kinematics(m, d)
+        drop = np.array(d.site_xpos[e.site])  # where the expert releases, with the drawer at drop_at
+        d.qpos[e.qpos_adr] = opening
+        adr = sc.entities["akita_black_bowl_1"].qpos_adr
+        d.qpos[adr : adr + 7] = (drop[0] - (opening - drop_at) + dx, drop[1], drop[2] + bowl.base_offset + dz, 1, 0, 0, 0)
+        mujoco.mj_forward(m, d)
+        fields = {k: jax.numpy.asarray(getattr(d, k)) for k in ("xpos", "xmat", "qpos", "qvel")}
+        return [bool(v) for v in predicates.atom_values(goal, types.SimpleNamespace(**fields))[:2]]
+
+    cab_x = sc.mj_model.body_pos[sc.entities["white_cabinet_1"].body][0]
+    assert values(0.14) == [False, True]  # in the open drawer: In, not Close
+    assert values(0.0) == [True, True]  # carried in as it closed
+    assert values(0.14, dx=-0.12) == [False, False]  # in front of the drawer
+    assert values(0.14, dz=0.1) == [False, False]  # above it
+    # The drop point lies in front of the cabinet and of the closed drawers' handle bars above it.
+    d = mujoco.MjData(m)
+    d.qpos[:] = sc.home_qpos
+    d.qpos[e.qpos_adr] = 0.14
+    mujoco.mj_kinematics(m, d)
+    bars = min(d.site_xpos[o.handle_site][0] for o in others)
+    assert d.site_xpos[e.site][0] < bars - 0.02 and d.site_xpos[e.site][0] < cab_x - 0.1
+    phases = expert_lib.phases_for(sc, t)
+    assert phases[0].anchor == sc.entities["akita_black_bowl_1"].site and phases[4].anchor == e.site  # In first
+    assert phases[8].anchor == e.handle_site and phases[10].offset[0] == pytest.approx(0.14)  # then push it shut
+
+
+CADDY_BACK = "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy.bddl"
+
+
+def test_caddy_compartments_hold_a_standing_book_along_them():
+    """A desk caddy's four compartments are entities of their own beside one another; In holds for
+    a book standing in one (not in its neighbour, not above it), its walls are paired with the book,
+    and the expert carries the book with its face along the compartment (the jaw across it)."""
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates
+
+    t = bddl.to_task(bddl.parse(_bundled("libero10", CADDY_BACK)))
+    sides = ("front", "back", "left", "right")
+    assert [e.name for e in t.fixtures] == ["desk_caddy_1"] + [f"desk_caddy_1_{s}_contain_region" for s in sides]
+    back = "desk_caddy_1_back_contain_region"
+    assert t.goal == (Atom("In", ("black_book_1", back)),)
+    sc = scene_lib.build_scene([t])
+    m = sc.mj_model
+    geom = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+    pairs = {frozenset((int(a), int(b))) for a, b in zip(m.pair_geom1, m.pair_geom2)}
+    assert all(frozenset((geom("black_book_1_geom0"), geom(f"{back}_geom{k}"))) in pairs for k in range(5))
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    centre = {s: np.array(d.xpos[sc.entities[f"desk_caddy_1_{s}_contain_region"].body]) for s in sides}
+    caddy = np.array(d.xpos[sc.entities["desk_caddy_1"].body])
+    # LIBERO turns the caddy by pi: its front faces the camera (+x), its right is at +y, where
+    # LIBERO's "to the right of the caddy" region lies.
+    assert centre["front"][0] > caddy[0] > centre["back"][0] and centre["right"][1] > caddy[1] > centre["left"][1]
+    goal = predicates.goal_arrays(sc, t)
+    book = categories.OBJECTS["black_book"]
+    holds = lambda p, yaw: bool(predicates.atom_values(goal, _forward_yaw(sc, "black_book_1", p, yaw))[0])
+    up = np.array([0.0, 0.0, book.base_offset])
+    assert holds(centre["back"] + up, 0.5 * np.pi)  # standing in it, its face along the compartment (world y)
+    assert not holds(centre["front"] + up, 0.5 * np.pi)  # in another compartment
+    assert not holds(centre["back"] + up + [0.0, 0.0, 0.1], 0.5 * np.pi)  # above it
+    slot = expert_lib.compartment_slot(t, t.goal[0])
+    assert slot[:2] == (0.0, 0.0) and abs(abs(slot[2]) - 0.5 * np.pi) < 1e-9  # the jaw along x, the book along y
+    phases = expert_lib.phases_for(sc, t)
+    assert phases[4].anchor == sc.entities[back].site and all(p.yaw == slot[2] for p in phases[3:8])
+
+
+def _forward_yaw(sc, name, pos, yaw):
+    """The predicates' fields with object ``name`` at ``pos`` turned by ``yaw`` (the rest parked)."""
+    d = mujoco.MjData(sc.mj_model)
+    d.qpos[:] = sc.home_qpos
+    adr = sc.entities[name].qpos_adr
+    d.qpos[adr : adr + 7] = (*pos, np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+    mujoco.mj_forward(sc.mj_model, d)
+    return types.SimpleNamespace(**{k: jax.numpy.asarray(getattr(d, k)) for k in ("xpos", "xmat", "qpos", "qvel")})
 
 
 def test_stack_cycle_is_refused(tmp_path):

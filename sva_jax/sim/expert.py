@@ -108,6 +108,8 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
     if into:
         release = tc.rim_height * 0.3 + oc.base_offset + g + 0.01
         above = tc.rim_height + 2 * oc.base_offset + g + 0.05
+        # a drawer: carried in over the cabinet's top (``clearance`` above the drawer's floor)
+        above = max(above, getattr(tc, "clearance", 0.0) + oc.base_offset + g + 0.03)
     else:
         release = tc.top_height + oc.base_offset + g + 0.012
         above = tc.top_height + 2 * oc.base_offset + g + 0.06
@@ -167,9 +169,27 @@ def row_slots(task: Task) -> dict[str, tuple[float, float, float]]:
     return out
 
 
-def _drawer(scene, fixture: str, open_: bool) -> list[Phase]:
+def compartment_slot(task: Task, atom) -> tuple[float, float, float] | None:
+    """Where ``atom`` (In a caddy's compartment) releases its object: (0, 0, gripper yaw) at the
+    compartment's centre, the jaw across the compartment's long side, so that a box gripped across
+    its long side (a standing book) goes in with its face along the compartment; None for any other
+    atom. Drawers are dropped into at their site like any container."""
+    if atom.predicate != "In":
+        return None
+    t = task.entity(atom.args[1])
+    c = categories.lookup(t.category)
+    if not (getattr(c, "part", False) and c.joint is None and c.container):
+        return None
+    along = 0.0 if c.inner_half[0] >= c.inner_half[1] else 0.5 * math.pi
+    return (0.0, 0.0, _fold(0.5 * (t.region.yaw[0] + t.region.yaw[1]) + along))
+
+
+def _drawer(scene, fixture: str, open_: bool, start: float = 0.0) -> list[Phase]:
+    """Open: hook the gap behind the handle bar and pull. Close: push the bar from the robot's side,
+    further where the drawer starts open beyond 14 cm (``start``, its initial opening)."""
     f = scene.entities[fixture]
     h = f.handle_site
+    push = 0.14 + max(0.0, start - 0.14)
     if open_:
         dx = categories.DRAWER_GAP_CENTER  # fingers go into the gap between bar and panel, then pull the bar
         return [
@@ -181,8 +201,8 @@ def _drawer(scene, fixture: str, open_: bool) -> list[Phase]:
     return [  # push the bar from the robot's side
         Phase(h, (-0.035, 0.0, 0.10), CLOSE, speed=1.0, tol=0.012),
         Phase(h, (-0.035, 0.0, 0.0), CLOSE, speed=0.4, tol=0.006),
-        Phase(h, (0.14, 0.0, 0.0), CLOSE, speed=0.35, tol=0.01, max_steps=50),
-        Phase(h, (0.11, 0.0, 0.10), CLOSE, speed=0.6, tol=0.015),
+        Phase(h, (push, 0.0, 0.0), CLOSE, speed=0.35, tol=0.01, max_steps=50),
+        Phase(h, (push - 0.03, 0.0, 0.10), CLOSE, speed=0.6, tol=0.015),
     ]
 
 
@@ -224,19 +244,25 @@ def stack_level(task: Task, atom) -> int:
 
 def phases_for(scene, task: Task) -> list[Phase]:
     """The phase list that solves ``task`` (goal atoms are solved in order, except that a fixture
-    receiving a row of objects is worked first: the row would stand in its lever's way; and that a
-    stack is built bottom first, :func:`stack_level`)."""
+    receiving a row of objects is worked first: the row would stand in its lever's way; that a
+    drawer is closed only after what goes In it ("close the drawer" may come first in a goal); and
+    that a stack is built bottom first, :func:`stack_level`)."""
     slots = row_slots(task)
     row_targets = {a.args[1] for a in task.goal if a.predicate in ("On", "In") and a.args[0] in slots}
+    filled = {a.args[1] for a in task.goal if a.predicate == "In"}  # a drawer is closed after things go In it
     goal = sorted(task.goal, key=lambda a: (not (a.predicate not in ("On", "In") and a.args[0] in row_targets),
+                                            a.predicate == "Close" and a.args[0] in filled,
                                             stack_level(task, a)))
     phases: list[Phase] = []
     for atom in goal:
         pred, args = atom.predicate, atom.args
         if pred in ("On", "In"):
-            phases += _pick_and_place(scene, args[0], args[1], into=pred == "In", slot=slots.get(args[0]))
+            slot = slots.get(args[0]) or compartment_slot(task, atom)
+            phases += _pick_and_place(scene, args[0], args[1], into=pred == "In", slot=slot)
         elif pred in ("Open", "Close"):
-            phases += _drawer(scene, args[0], open_=pred == "Open")
+            e = task.entity(args[0])
+            joint = categories.FIXTURES[e.category].joint
+            phases += _drawer(scene, args[0], open_=pred == "Open", start=joint.default if e.joint_init is None else e.joint_init)
         else:
             e = task.entity(args[0])
             joint = categories.FIXTURES[e.category].joint

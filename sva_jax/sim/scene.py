@@ -92,6 +92,7 @@ class EntityIndex:
     dof_adr: int = -1
     handle_site: int = -1  # fixtures with a joint: grasp/push point on the moving part
     pivot_site: int = -1  # fixtures with a joint: the joint anchor on the static part
+    moving_body: int = -1  # fixtures with a joint: the moving body (a drawer's In is tested in its frame)
     geoms: tuple[int, ...] = ()
 
 
@@ -158,13 +159,20 @@ def _add_part(spec: mujoco.MjSpec, body, part: categories.Part, name: str, group
     return g
 
 
+def _pair_geoms(e: Entity) -> list[tuple[str, categories.Part]]:
+    """(geom name, part) of what an entity offers to explicit contacts: its parts, and for a part
+    of a fixture (a drawer) the parts of its moving body (what is put In a drawer lies on them)."""
+    cat = categories.lookup(e.category)
+    out = [(f"{e.name}_geom{i}", p) for i, p in enumerate(cat.parts)]
+    if getattr(cat, "part", False) and cat.joint is not None:
+        out += [(f"{e.name}_moving{i}", p) for i, p in enumerate(cat.joint.moving_parts)]
+    return out
+
+
 def _pair_parts(spec: mujoco.MjSpec, a: Entity, b: Entity, done: set[tuple[str, str]]) -> None:
     """Explicit contacts between every colliding part of ``a`` and of ``b`` (once per geom pair)."""
-    a_parts = categories.lookup(a.category).parts
-    b_parts = categories.lookup(b.category).parts
-    for i, pa in enumerate(a_parts):
-        for j, pb in enumerate(b_parts):
-            g1, g2 = f"{a.name}_geom{i}", f"{b.name}_geom{j}"
+    for g1, pa in _pair_geoms(a):
+        for g2, pb in _pair_geoms(b):
             if not (pa.collide and pb.collide) or (g1, g2) in done:
                 continue
             done.add((g1, g2))
@@ -294,22 +302,31 @@ def build_scene(tasks: Sequence[Task], physics: PhysicsConfig = PhysicsConfig(),
             cat = categories.FIXTURES[e.category]
             cx, cy = e.region.center
             yaw = 0.5 * (e.region.yaw[0] + e.region.yaw[1])
-            body = wb.add_body(name=e.name, pos=[cx, cy, TABLE_Z], quat=[math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)])
-            body.add_site(name=f"{e.name}_site", size=[0.005, 0, 0], rgba=[0, 0, 0, 0], group=4)
+            px, py, pz = cat.part_pos  # a part of a fixture (a caddy's compartment) stands off its centre
+            c, s = math.cos(yaw), math.sin(yaw)
+            pos = [cx, cy, TABLE_Z] if cat.part_pos == (0.0, 0.0, 0.0) else [cx + c * px - s * py, cy + s * px + c * py, TABLE_Z + pz]
+            body = wb.add_body(name=e.name, pos=pos, quat=[math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)])
+            if not (cat.part and cat.joint is not None):  # a drawer's site (where things are dropped in) moves with it
+                body.add_site(name=f"{e.name}_site", size=[0.005, 0, 0], rgba=[0, 0, 0, 0], group=4)
             for k, part in enumerate(cat.parts):
                 _add_part(spec, body, part, f"{e.name}_geom{k}", SHELL, 1.0)
             if cat.joint is not None:
                 j = cat.joint
-                moving = body.add_body(name=f"{e.name}_moving")
+                o = np.array(j.body_pos)  # the moving body's origin; parts, handle and anchor are in the fixture frame
+                local = lambda p: [float(v) for v in np.array(p) - o] if j.body_pos != (0.0, 0.0, 0.0) else list(p)
+                moving = body.add_body(name=f"{e.name}_moving", pos=list(j.body_pos))
                 moving.explicitinertial = True
                 moving.mass, moving.inertia = 0.5, [0.002, 0.002, 0.002]
                 jtype = mujoco.mjtJoint.mjJNT_SLIDE if j.kind == "slide" else mujoco.mjtJoint.mjJNT_HINGE
-                moving.add_joint(name=f"{e.name}_joint", type=jtype, axis=list(j.axis), pos=list(j.pos),
+                moving.add_joint(name=f"{e.name}_joint", type=jtype, axis=list(j.axis), pos=local(j.pos),
                                  range=list(j.range), limited=mujoco.mjtLimited.mjLIMITED_TRUE,
                                  damping=j.damping, armature=0.01)
                 for k, part in enumerate(j.moving_parts):
-                    _add_part(spec, moving, part, f"{e.name}_moving{k}", MOVING, 1.0)
-                moving.add_site(name=f"{e.name}_handle", pos=list(j.handle), size=[0.005, 0, 0], rgba=[0, 0, 0, 0], group=4)
+                    _add_part(spec, moving, dataclasses.replace(part, pos=tuple(local(part.pos))),
+                              f"{e.name}_moving{k}", MOVING, 1.0)
+                moving.add_site(name=f"{e.name}_handle", pos=local(j.handle), size=[0.005, 0, 0], rgba=[0, 0, 0, 0], group=4)
+                if cat.part:
+                    moving.add_site(name=f"{e.name}_site", pos=list(cat.drop), size=[0.005, 0, 0], rgba=[0, 0, 0, 0], group=4)
                 body.add_site(name=f"{e.name}_pivot", pos=list(j.pos), size=[0.005, 0, 0], rgba=[0, 0, 0, 0], group=4)
         else:
             cat = categories.OBJECTS[e.category]
@@ -367,7 +384,7 @@ def _index(name, m: mujoco.MjModel, physics, entities: list[Entity], tasks) -> S
                 mb = bid(f"{e.name}_moving")
                 moving_geoms = tuple(int(g) for g in np.nonzero(m.geom_bodyid == mb)[0])
                 kw = dict(qpos_adr=int(m.jnt_qposadr[j]), dof_adr=int(m.jnt_dofadr[j]),
-                          handle_site=sid(f"{e.name}_handle"), pivot_site=sid(f"{e.name}_pivot"))
+                          handle_site=sid(f"{e.name}_handle"), pivot_site=sid(f"{e.name}_pivot"), moving_body=mb)
             table[e.name] = EntityIndex(e.name, e.category, False, body, sid(f"{e.name}_site"),
                                         geoms=geoms + moving_geoms, **kw)
     arm_j = [jid(f"joint{i + 1}") for i in range(7)]

@@ -7,8 +7,8 @@ error, both naming the file and the field:
 * :class:`BDDLError`: the file is malformed (a missing section, a bad
   ``:ranges``, an unknown predicate, an undeclared name);
 * :class:`UnsupportedTask`: the file is well formed but asks for something our
-  simulator cannot express (a second drawer, a category with no proxy, a
-  container compartment). No goal atom is ever dropped.
+  simulator cannot express (a hinged door, a category with no proxy, a
+  shelf compartment). No goal atom is ever dropped.
 
 A goal On a region of the table ("to the right of the plate") targets an
 area entity named like the region (category ``table_area``: no geoms, its box
@@ -286,47 +286,47 @@ PROXY = {
         "akita_black_bowl", "white_bowl", "plate", "basket", "butter", "cream_cheese", "alphabet_soup",
         "tomato_sauce", "ketchup", "milk", "orange_juice", "chocolate_pudding", "new_salad_dressing",
         "porcelain_mug", "red_coffee_mug", "white_yellow_mug", "wooden_tray", "moka_pot", "chefmate_8_frypan",
-        "wooden_cabinet", "white_cabinet", "flat_stove", "wooden_two_layer_shelf", "black_book", "yellow_book",
+        "flat_stove", "wooden_two_layer_shelf", "black_book", "yellow_book",
         "microwave", "wine_rack", "desk_caddy", "wine_bottle",
     )
 }
+PROXY.update({"wooden_cabinet": "wooden_cabinet3", "white_cabinet": "white_cabinet3"})  # three drawers each
 # Categories we know we cannot model, with the reason (better than "unknown").
 NOT_MODELLED: dict[str, str] = {}
 
 # Yaw of our proxy = LIBERO yaw + offset (radians), for proxies whose front differs.
 # LIBERO's wooden cabinet faces +x at yaw 0 (its files turn it by pi); its white cabinet
 # faces the robot at yaw 0 already (its files leave it at 0), like our proxies.
-YAW_OFFSET = {"wooden_cabinet": -math.pi}
+YAW_OFFSET = {"wooden_cabinet3": -math.pi}
 
 # A LIBERO region of an entity (by region name) -> what it is on our proxy:
 #   "support": On X <region> means On X <entity>;  "container": In X <region> means In X <entity>;
-#   "drawer": Open / Close <region> act on the proxy's one articulation.
+#   "part": the region is a part of the proxy that is an entity of its own, named like the region
+#   (PARTS: a cabinet's drawer, which Open / Close act on and things go In; a caddy's compartment).
 # Region names of a proxy missing here are unsupported, with the reason in REGION_UNSUPPORTED.
-_CABINET_REGIONS = {"top_side": "support", "top_region": "drawer"}
+PARTS = {
+    cabinet: {f"{level}_region": f"{cabinet}_{level}_drawer" for level in categories.CABINET3_SLOTS}
+    for cabinet in ("wooden_cabinet3", "white_cabinet3")
+}
+PARTS["desk_caddy"] = {f"{side}_contain_region": f"desk_caddy_{side}_compartment" for side in categories.CADDY_COMPARTMENTS}
+_CABINET_REGIONS = {"top_side": "support", **{r: "part" for r in PARTS["wooden_cabinet3"]}}
 REGION_ROLES = {
     "flat_stove": {"cook_region": "support"},
     "basket": {"contain_region": "container"},
     "wooden_tray": {"contain_region": "container"},
     "plate": {},
-    "wooden_cabinet": _CABINET_REGIONS,
-    "white_cabinet": _CABINET_REGIONS,
+    "wooden_cabinet3": _CABINET_REGIONS,
+    "white_cabinet3": _CABINET_REGIONS,
     "wooden_two_layer_shelf": {"top_side": "support"},
-    "microwave": {}, "wine_rack": {}, "desk_caddy": {},
+    "microwave": {}, "wine_rack": {}, "desk_caddy": {r: "part" for r in PARTS["desk_caddy"]},
 }
 REGION_UNSUPPORTED = {
-    ("wooden_cabinet", "middle_region"): "the cabinet proxy has one drawer (LIBERO's top drawer)",
-    ("wooden_cabinet", "bottom_region"): "the cabinet proxy has one drawer (LIBERO's top drawer)",
-    ("white_cabinet", "middle_region"): "the cabinet proxy has one drawer (LIBERO's top drawer)",
-    ("white_cabinet", "bottom_region"): "the cabinet proxy has one drawer (LIBERO's top drawer)",
     ("wooden_two_layer_shelf", "top_region"): "the shelf proxy is a solid block: its compartments are not modelled",
     ("wooden_two_layer_shelf", "bottom_region"): "the shelf proxy is a solid block: its compartments are not modelled",
     ("microwave", "heating_region"): "the microwave proxy is a solid block: its door and inside are not modelled",
     ("microwave", "top_side"): "the microwave proxy's top is not a support here",
     ("wine_rack", "top_region"): "the wine rack proxy is a solid block: its bottle slots are not modelled",
-    **{("desk_caddy", f"{side}_contain_region"): "the desk caddy proxy is a solid block: its compartments are not modelled"
-       for side in ("front", "back", "left", "right")},
 }
-IN_DRAWER_REASON = "putting things in a drawer is not modelled (the drawer proxy is a front panel, not a container)"
 
 # LIBERO predicate -> ours.
 PREDICATE = {"on": "On", "in": "In", "open": "Open", "close": "Close", "turnon": "TurnOn", "turnoff": "TurnOff"}
@@ -359,7 +359,8 @@ def _shrink_to_clear(fixtures: tuple[Entity, ...], objects: tuple[Entity, ...]) 
     the task stays invalid and ``validate`` names the pair.
     """
     objs = list(objects)
-    bodies = [f for f in fixtures if not categories.is_area(f.category)]  # an area has nothing to clear
+    # an area has nothing to clear, a drawer lies within its cabinet's footprint
+    bodies = [f for f in fixtures if not (categories.is_area(f.category) or categories.is_part(f.category))]
     for i in range(len(objs)):
         for other in bodies + objs[:i]:
             j = objs.index(other) if other in objs else None
@@ -407,12 +408,17 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
                 kind = "fixture" if field == ":fixtures" else "object"
                 raise UnsupportedTask(file, field, f"{inst}: our proxy {PROXY[cat]!r} is not a {kind}")
             proxy[inst] = PROXY[cat]
+    parts: dict[str, list[str]] = {}  # fixture -> its part entities (named like LIBERO's regions)
+    for inst in problem.fixtures:
+        for region, part_cat in PARTS.get(proxy.get(inst, ""), {}).items():
+            parts.setdefault(inst, []).append(f"{inst}_{region}")
+            proxy[f"{inst}_{region}"] = part_cat
 
     def is_table(inst: str) -> bool:
         return problem.fixtures.get(inst) in TABLES
 
     def resolve(region_name: str, field: str, atom: str) -> tuple[str, str]:
-        """A region argument -> (entity, role)."""
+        """A region argument -> (entity, role); a "part" region is an entity of its own."""
         r = problem.regions[region_name]
         if is_table(r.target):
             raise UnsupportedTask(file, field, f"{atom}: placing at a table region ({region_name}) has no predicate here")
@@ -421,7 +427,7 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
         if role is None:
             reason = REGION_UNSUPPORTED.get((cat, r.name), f"region {r.name!r} of a {cat} is not modelled")
             raise UnsupportedTask(file, field, f"{region_name}: {reason}")
-        return r.target, role
+        return (region_name if role == "part" else r.target), role
 
     # Placement regions and initial joint values from :init.
     regions: dict[str, Region] = {}
@@ -447,7 +453,7 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
             ent = args[0]
             if ent in problem.regions:
                 ent, role = resolve(ent, ":init", text)
-                if role != "drawer":
+                if role != "part":
                     raise UnsupportedTask(file, ":init", f"{text}: {args[0]} is not an articulation")
             if ent not in proxy or proxy[ent] not in categories.FIXTURES or categories.FIXTURES[proxy[ent]].joint is None:
                 raise UnsupportedTask(file, ":init", f"{text}: {ent} has no articulation in our proxy")
@@ -458,6 +464,10 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
             joint_init[ent] = _articulated_on(joint) if pred in ("open", "turnon") else joint.default
         else:
             raise UnsupportedTask(file, ":init", f"{text}: only placements on the table and joint states are modelled")
+    for inst, names in parts.items():  # a part stands where its fixture stands
+        for n in names:
+            if inst in regions:
+                regions[n] = regions[inst]
     for ent in proxy:
         if ent not in regions:
             raise UnsupportedTask(file, ":init", f"{ent} has no (On {ent} <table region>) placement")
@@ -486,9 +496,9 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
                 proxy[args[1]] = categories.TABLE_AREA
             elif args[1] in problem.regions:
                 target, role = resolve(args[1], ":goal", text)
-                if pred == "in" and role == "drawer":
-                    raise UnsupportedTask(file, ":goal", f"{args[1]}: {IN_DRAWER_REASON}")
                 wanted = "support" if pred == "on" else "container"
+                if role == "part":  # what the part's own category is checked below
+                    role = wanted
                 if role != wanted:
                     raise UnsupportedTask(file, ":goal", f"{text}: {args[1]} is a {role}, not a {wanted}")
                 args[1] = target
@@ -501,7 +511,7 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
         else:
             if args[0] in problem.regions:
                 ent, role = resolve(args[0], ":goal", text)
-                if role != "drawer":
+                if role != "part":
                     raise UnsupportedTask(file, ":goal", f"{text}: {args[0]} is not an articulation")
                 args[0] = ent
             spec = categories.lookup(proxy.get(args[0], "")) if args[0] in proxy else None
@@ -537,7 +547,8 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
     def entity(inst: str) -> Entity:
         return Entity(inst, proxy[inst], regions[inst], joint_init=joint_init.get(inst))
 
-    fixtures = tuple(entity(n) for n in problem.fixtures if n in proxy) + tuple(areas.values())
+    fixtures = tuple(entity(p) for n in problem.fixtures if n in proxy for p in [n] + parts.get(n, []))
+    fixtures += tuple(areas.values())
     objects = _shrink_to_clear(fixtures, tuple(entity(n) for n in problem.objects))
     try:
         return Task(name=name, scene=scene, language=problem.language, objects=objects, fixtures=fixtures,

@@ -64,6 +64,10 @@ class Joint:
     damping: float
     moving_parts: tuple[Part, ...]  # geoms of the moving body (frame = fixture frame at value 0)
     handle: tuple[float, float, float]  # grasp / push point on the moving body (at value 0)
+    # Where the moving body's origin sits in the fixture frame at value 0 (parts, handle and anchor
+    # stay given in the fixture frame). A drawer that holds things has it at its floor's top centre:
+    # In is tested in that frame (sim/predicates.py).
+    body_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +85,17 @@ class FixtureCategory:
     # A goal area (LIBERO's table regions, "to the right of the plate"): no geoms and no footprint;
     # On holds inside the box of the task entity's region, at rest on the table (see TABLE_AREA).
     area: bool = False
+    # A part of another fixture, an entity of its own (a cabinet's drawer, with its own joint; a
+    # caddy's compartment): no footprint of its own, its body at ``part_pos`` in the frame of the
+    # fixture it belongs to, its parts in its own frame. A drawer (a joint, no parts on its fixed
+    # body) holds things In its moving body (``inner_half`` about the body's origin, which is the
+    # floor's top centre), dropped at ``drop`` (moving-body frame) after clearing ``clearance``
+    # above that origin (the top of the cabinet around it); a compartment holds them about its
+    # body's origin (its floor's top centre).
+    part: bool = False
+    part_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    drop: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    clearance: float = 0.0
 
 
 DARK = (0.12, 0.12, 0.13, 1.0)
@@ -272,6 +287,60 @@ FIXTURES["white_cabinet"] = dataclasses.replace(  # LIBERO's white cabinet: the 
     FIXTURES["wooden_cabinet"], name="white_cabinet",
     parts=tuple(dataclasses.replace(p, rgba=WHITE) for p in FIXTURES["wooden_cabinet"].parts),
 )
+
+# LIBERO's cabinets (wooden and white): a 27 cm tall shell (a solid box: it meets only the fingers)
+# with three drawers in front of it, each an entity of its own (``part``: bddl.py names it like
+# LIBERO's region, "wooden_cabinet_1_top_region") with a slide joint, a front panel and handle bar
+# like the tiny cabinet's drawer, and an open box behind the panel (floor and walls, meeting only
+# what a goal puts In the drawer) that slides out of the shell. The bottom drawer is the deep one
+# (a wine bottle stands in it). The tiny suite keeps its one-drawer ``wooden_cabinet``.
+CABINET3_TOP = 0.27
+CABINET3_SLOTS = {"top": (0.195, 0.265), "middle": (0.125, 0.195), "bottom": (0.01, 0.125)}  # z of each drawer
+_INNER3 = (0.075, 0.09)  # inner half extents of a drawer box; its inside spans x -0.095 .. 0.055
+_INNER3_X = -0.02  # the inside's centre (x, fixture frame, closed)
+
+
+def _cabinet3_drawer(slot: tuple[float, float], rgba) -> tuple[Joint, float, float]:
+    """A drawer of the three-drawer cabinet at ``slot`` (z range): its joint, floor-top height and rim."""
+    lo, hi = slot
+    mid = 0.5 * (lo + hi)
+    floor_top = lo + 0.01
+    rim = hi - lo - 0.025  # the walls end 1.5 cm under the slot's top
+    wz = floor_top + 0.5 * rim
+    ix, iy = _INNER3
+    parts = (
+        Part("box", (0.008, 0.1, 0.5 * (hi - lo) - 0.004), (-0.108, 0.0, mid), rgba),  # front panel
+        Part("box", (0.007, 0.05, 0.007), (-0.16, 0.0, mid + 0.007), STEEL),  # handle bar, as the tiny drawer's
+        Part("box", (0.022, 0.006, 0.006), (-0.138, 0.044, mid + 0.007), STEEL, collide=False),  # posts
+        Part("box", (0.022, 0.006, 0.006), (-0.138, -0.044, mid + 0.007), STEEL, collide=False),
+        # the box: floor, back and side walls (only what goes In the drawer meets them)
+        Part("box", (ix + 0.005, iy + 0.01, 0.004), (_INNER3_X, 0.0, floor_top - 0.004), rgba, pairs_only=True),
+        Part("box", (0.005, iy + 0.01, 0.5 * rim), (_INNER3_X + ix + 0.005, 0.0, wz), rgba, pairs_only=True),
+        Part("box", (ix + 0.005, 0.005, 0.5 * rim), (_INNER3_X, iy + 0.005, wz), rgba, pairs_only=True),
+        Part("box", (ix + 0.005, 0.005, 0.5 * rim), (_INNER3_X, -iy - 0.005, wz), rgba, pairs_only=True),
+    )
+    joint = Joint(
+        kind="slide", role="drawer", axis=(-1.0, 0.0, 0.0), pos=(0.0, 0.0, 0.0), range=(0.0, 0.18),
+        default=0.0, on_threshold=0.10, off_threshold=0.02, damping=8.0, moving_parts=parts,
+        handle=(-0.16, 0.0, mid + 0.007), body_pos=(_INNER3_X, 0.0, floor_top),
+    )
+    return joint, floor_top, rim
+
+
+for _colour, _rgba in (("wooden", WOOD), ("white", WHITE)):
+    FIXTURES[f"{_colour}_cabinet3"] = FixtureCategory(
+        f"{_colour}_cabinet3", (Part("box", (0.1, 0.12, 0.5 * CABINET3_TOP), (0.0, 0.0, 0.5 * CABINET3_TOP), _rgba),),
+        footprint_radius=0.17, support=True, support_radius=0.06, top_height=CABINET3_TOP,
+    )
+    for _level, _slot in CABINET3_SLOTS.items():
+        _joint, _floor, _rim = _cabinet3_drawer(_slot, _rgba)
+        FIXTURES[f"{_colour}_cabinet3_{_level}_drawer"] = FixtureCategory(
+            f"{_colour}_cabinet3_{_level}_drawer", (), footprint_radius=0.0, joint=_joint, part=True,
+            container=True, inner_half=_INNER3, rim_height=_rim,
+            # dropped 4 cm behind the front panel (clear of the closed drawers' bars above it)
+            drop=(-_INNER3[0] + 0.04, 0.0, 0.0), clearance=CABINET3_TOP - _floor,
+        )
+
 FIXTURES["wooden_two_layer_shelf"] = FixtureCategory(  # a solid block: its two compartments are not modelled
     "wooden_two_layer_shelf", (Part("box", (0.09, 0.12, 0.1), (0.0, 0.0, 0.1), WOOD),),
     footprint_radius=0.15, support=True, support_radius=0.06, top_height=0.2,
@@ -283,10 +352,42 @@ FIXTURES["wooden_two_layer_shelf"] = FixtureCategory(  # a solid block: its two 
 for _name, _half, _rgba in (
     ("microwave", (0.13, 0.1, 0.09), (0.85, 0.85, 0.85, 1.0)),  # its door (LIBERO: facing -y at yaw 0) is not modelled
     ("wine_rack", (0.09, 0.12, 0.08), WOOD),  # its slanted bottle slots are not modelled
-    ("desk_caddy", (0.1, 0.07, 0.05), WOOD),  # its four compartments are not modelled
 ):
     FIXTURES[_name] = FixtureCategory(_name, (Part("box", _half, (0.0, 0.0, _half[2]), _rgba),),
                                       footprint_radius=math.hypot(_half[0], _half[1]) + 0.002)
+
+# LIBERO's desk caddy: four open boxes (compartments) of 5 x 11.5 cm inside and 8 cm walls laid as
+# a pinwheel around a 6.5 cm pen block, 18.5 cm square in all (LIBERO's scenes leave no more room
+# beside it). Named as seen from its front, which faces -x in its frame (LIBERO's files turn it by
+# pi, to face the agentview camera; "the right of the caddy" is then at +y): "front" (-x) and
+# "back" run along y, "left" (+y) and "right" along x, so a standing book (10 x 3 cm) fits each
+# with its face along the compartment. Each compartment is an entity of its own (``part``: bddl.py
+# names it like LIBERO's region, "desk_caddy_1_back_contain_region"); its floor and walls meet only
+# what a goal puts In it, the pen block meets the fingers.
+CADDY_COMPARTMENTS = {  # side -> (centre x, centre y, inner half x, inner half y) in the caddy frame
+    "front": (-0.0625, 0.03, 0.025, 0.0575), "back": (0.0625, -0.03, 0.025, 0.0575),
+    "left": (0.03, 0.0625, 0.0575, 0.025), "right": (-0.03, -0.0625, 0.0575, 0.025),
+}
+CADDY_RIM = 0.08
+_CADDY_FLOOR = 0.008  # floor top above the table
+FIXTURES["desk_caddy"] = FixtureCategory(
+    "desk_caddy", (Part("box", (0.0325, 0.0325, 0.04), (0.0, 0.0, 0.04), WOOD),),
+    footprint_radius=math.hypot(0.0925, 0.0925) + 0.002,
+)
+for _side, (_cx, _cy, _ix, _iy) in CADDY_COMPARTMENTS.items():
+    _wz = 0.5 * CADDY_RIM - 0.004  # wall centre above the floor's top (walls stand on the table)
+    FIXTURES[f"desk_caddy_{_side}_compartment"] = FixtureCategory(
+        f"desk_caddy_{_side}_compartment",
+        tuple(Part("box", size, pos, WOOD, pairs_only=True) for size, pos in (
+            ((_ix + 0.005, _iy + 0.005, 0.004), (0.0, 0.0, -0.004)),  # floor
+            ((0.0025, _iy + 0.005, 0.5 * CADDY_RIM + 0.004), (_ix + 0.0025, 0.0, _wz)),  # walls, 5 mm
+            ((0.0025, _iy + 0.005, 0.5 * CADDY_RIM + 0.004), (-_ix - 0.0025, 0.0, _wz)),
+            ((_ix + 0.005, 0.0025, 0.5 * CADDY_RIM + 0.004), (0.0, _iy + 0.0025, _wz)),
+            ((_ix + 0.005, 0.0025, 0.5 * CADDY_RIM + 0.004), (0.0, -_iy - 0.0025, _wz)),
+        )),
+        footprint_radius=0.0, part=True, part_pos=(_cx, _cy, _CADDY_FLOOR), container=True,
+        inner_half=(_ix, _iy), rim_height=CADDY_RIM,
+    )
 
 # The category of goal areas on the table: an entity of it is a region box of the task, its body
 # (at the box centre, on the table top) has no geoms, nothing collides with it.
@@ -297,6 +398,11 @@ FIXTURES[TABLE_AREA] = FixtureCategory(TABLE_AREA, (), footprint_radius=0.0, sup
 def is_area(category: str) -> bool:
     """Whether ``category`` is a goal area (no body to collide with or to overlap)."""
     return bool(getattr(FIXTURES.get(category), "area", False))
+
+
+def is_part(category: str) -> bool:
+    """Whether ``category`` is a part of another fixture (a drawer of a cabinet: no footprint of its own)."""
+    return bool(getattr(FIXTURES.get(category), "part", False))
 
 
 def lookup(category: str) -> ObjectCategory | FixtureCategory:

@@ -51,7 +51,8 @@ class CheckResult:
         t = self.task
         n = lambda k, word: f"{k} {word}{'' if k == 1 else 's'}"
         goal = " ".join(str(a) for a in t.goal)
-        fixtures = [e for e in t.fixtures if not categories.is_area(e.category)]  # a goal area is no fixture
+        # a goal area is no fixture, a drawer is part of its cabinet
+        fixtures = [e for e in t.fixtures if not (categories.is_area(e.category) or categories.is_part(e.category))]
         return f"OK {t.name}: {n(len(t.objects), 'object')}, {n(len(fixtures), 'fixture')}, goal {goal}"
 
 

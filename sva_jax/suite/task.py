@@ -205,6 +205,8 @@ def _check_overlaps(task: Task) -> None:
             a, b = ents[i], ents[j]
             if categories.is_area(a.category) or categories.is_area(b.category):
                 continue  # an area is a box on the table, not a body: objects may start inside it
+            if categories.is_part(a.category) or categories.is_part(b.category):
+                continue  # a drawer lies within its cabinet's footprint
             ra = categories.lookup(a.category).footprint_radius
             rb = categories.lookup(b.category).footprint_radius
             gap = region_distance(a, b)
