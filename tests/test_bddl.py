@@ -1,5 +1,6 @@
 """BDDL reader and the libero10 / libero90 suites: parsing, mapping, errors, coverage, scene builds."""
 
+import dataclasses
 import os
 import types
 
@@ -126,14 +127,10 @@ def test_unbalanced_parenthesis(tmp_path):
 @pytest.mark.parametrize(
     "suite, name, field, reason",
     [
-        ("libero10", "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it.bddl", ":init",
-         "(Open microwave_1): microwave_1 has no articulation in our proxy"),
         ("libero90", "KITCHEN_SCENE7_put_the_white_bowl_on_the_plate.bddl", ":init",
          "(On white_bowl_1 microwave_1_top_side): only placements on the table"),
         ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl", ":goal",
          "wine_rack_1_top_region: the wine rack proxy is a solid block: its bottle slots are not modelled"),
-        ("libero90", "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_under_the_cabinet_shelf.bddl", ":goal",
-         "wooden_two_layer_shelf_1_bottom_region: the shelf proxy is a solid block"),
     ],
 )
 def test_unsupported_file_names_reason(suite, name, field, reason):
@@ -350,6 +347,96 @@ def _forward_yaw(sc, name, pos, yaw):
     d.qpos[adr : adr + 7] = (*pos, np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
     mujoco.mj_forward(sc.mj_model, d)
     return types.SimpleNamespace(**{k: jax.numpy.asarray(getattr(d, k)) for k in ("xpos", "xmat", "qpos", "qvel")})
+
+
+MICROWAVE = "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it.bddl"
+
+
+def test_microwave_door_opens_on_its_hinge_and_holds_what_is_put_inside():
+    """The microwave: a hinged door (Open / Close on its angle, starting open as the file says), In
+    its cavity under the roof (not on the table in front, not on the roof), the mug paired with the
+    shell, and the expert's door waypoints on the handle's real arc for either yaw."""
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates
+
+    t = bddl.to_task(bddl.parse(_bundled("libero10", MICROWAVE)))
+    assert t.goal == (Atom("In", ("white_yellow_mug_1", "microwave_1")), Atom("Close", ("microwave_1",)))
+    joint = categories.FIXTURES["microwave"].joint
+    assert joint.kind == "hinge" and joint.on_threshold < t.entity("microwave_1").joint_init <= joint.range[1]
+    sc = scene_lib.build_scene([t])
+    m, mw = sc.mj_model, sc.entities["microwave_1"]
+    goal = predicates.goal_arrays(sc, t)
+
+    def values(angle, mug):
+        d = mujoco.MjData(m)
+        d.qpos[:] = sc.home_qpos
+        d.qpos[mw.qpos_adr] = angle
+        adr = sc.entities["white_yellow_mug_1"].qpos_adr
+        d.qpos[adr : adr + 7] = (*mug, 1.0, 0.0, 0.0, 0.0)
+        mujoco.mj_forward(m, d)
+        fields = {k: jax.numpy.asarray(getattr(d, k)) for k in ("xpos", "xmat", "qpos", "qvel")}
+        return [bool(v) for v in predicates.atom_values(goal, types.SimpleNamespace(**fields))[:2]]
+
+    base = np.array(m.body_pos[mw.body])
+    mug_z = categories.MICROWAVE_FLOOR + categories.OBJECTS["white_yellow_mug"].base_offset
+    assert values(0.0, base + [0.0, 0.0, mug_z]) == [True, True]  # inside, door shut
+    assert values(1.2, base + [0.0, 0.0, mug_z]) == [True, False]  # inside, door open
+    assert values(0.0, base + [0.0, -0.2, categories.OBJECTS["white_yellow_mug"].base_offset])[0] is False  # in front
+    assert values(0.0, base + [0.0, 0.0, 0.18 + 0.03])[0] is False  # on the roof
+    # The expert's hook point follows the handle on its arc, for the yaw of scene 6 (0) and of scene 7 (pi).
+    for yaw in (0.0, np.pi):
+        ty = dataclasses.replace(t, fixtures=tuple(dataclasses.replace(e, region=dataclasses.replace(e.region, yaw=(yaw, yaw)))
+                                                  for e in t.fixtures))
+        sy = scene_lib.build_scene([ty])
+        opening = expert_lib._door(sy, ty, "microwave_1", open_=True, start=0.0)
+        d = mujoco.MjData(sy.mj_model)
+        for k, angle in enumerate((0.0, *expert_lib.DOOR_PULL)):
+            d.qpos[sy.entities["microwave_1"].qpos_adr] = angle
+            mujoco.mj_kinematics(sy.mj_model, d)
+            e = sy.entities["microwave_1"]
+            handle, pivot = d.site_xpos[e.handle_site], d.site_xpos[e.pivot_site]
+            towards_door = d.xmat[sy.entities["microwave_1"].moving_body].reshape(3, 3)[:, 1]  # the door's +y
+            gap = handle + categories.DRAWER_GAP_CENTER * towards_door
+            np.testing.assert_allclose(pivot + opening[1 + k].offset, gap, atol=1e-6)
+    plan = expert_lib.phases_for(sc, t)
+    assert plan[0].anchor == sc.entities["white_yellow_mug_1"].site and plan[10].anchor == mw.pivot_site  # in, then shut
+
+
+SHELF_UNDER = "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_under_the_cabinet_shelf.bddl"
+
+
+def test_shelf_compartments_take_a_standing_book_through_the_front():
+    """The two-layer shelf: two compartments (entities named like LIBERO's regions) one above the
+    other, In holds on the right board only, and the expert slides the book in from the open side
+    at the compartment's height, its face across the opening."""
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates
+
+    t = bddl.to_task(bddl.parse(_bundled("libero90", SHELF_UNDER)))
+    bottom, top = "wooden_two_layer_shelf_1_bottom_region", "wooden_two_layer_shelf_1_top_region"
+    assert t.goal == (Atom("In", ("yellow_book_1", bottom)),)
+    assert {e.name for e in t.fixtures} == {"wooden_two_layer_shelf_1", top, bottom}
+    sc = scene_lib.build_scene([t])
+    d = mujoco.MjData(sc.mj_model)
+    mujoco.mj_kinematics(sc.mj_model, d)
+    floor = {n: np.array(d.xpos[sc.entities[n].body]) for n in (bottom, top)}
+    assert floor[top][2] - floor[bottom][2] == pytest.approx(categories.SHELF_BOARDS[1] - categories.SHELF_BOARDS[0])
+    goal = predicates.goal_arrays(sc, t)
+    up = np.array([0.0, 0.0, categories.OBJECTS["yellow_book"].base_offset])
+    holds = lambda p: bool(predicates.atom_values(goal, _forward_yaw(sc, "yellow_book_1", p, 0.0))[0])
+    assert holds(floor[bottom] + up)
+    assert not holds(floor[top] + up)  # the other compartment
+    assert not holds(floor[bottom] + up + [0.0, -0.15, 0.0])  # in front of the shelf
+    phases = expert_lib.phases_for(sc, t)
+    site = sc.entities[bottom].site
+    inside = next(p for p in phases if p.anchor == site and p.offset[:2] == (0.0, 0.0))
+    outside = next(p for p in phases if p.anchor == site)
+    assert outside.offset[1] < -0.15 and inside.offset[2] == pytest.approx(outside.offset[2] - 0.12)  # from the front (-y)
+    book = categories.OBJECTS["yellow_book"]
+    bottom_edge = inside.offset[2] - book.grasp_height - book.base_offset  # the book's bottom above the board
+    assert 0.0 < bottom_edge < 0.03 and bottom_edge + 2 * book.top_height < categories.FIXTURES[
+        "wooden_two_layer_shelf_bottom_compartment"].rim_height  # clear of the board above
+    assert phases[0].long_grasp and phases[0].yaw == 0.0  # across the book's thickness, the jaw along the way in
 
 
 def test_stack_cycle_is_refused(tmp_path):

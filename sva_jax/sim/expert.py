@@ -190,19 +190,108 @@ def _drawer(scene, fixture: str, open_: bool, start: float = 0.0) -> list[Phase]
     f = scene.entities[fixture]
     h = f.handle_site
     push = 0.14 + max(0.0, start - 0.14)
+    cat = categories.FIXTURES[f.category]
+    # A cabinet's drawer (a part) is left 12 cm above its cabinet's top, so that the way to what is
+    # picked next does not sweep the open drawer's front shut.
+    rise = 0.10
+    if cat.part:
+        rise = max(rise, cat.clearance + cat.joint.body_pos[2] - cat.joint.handle[2] + 0.12)
     if open_:
         dx = categories.DRAWER_GAP_CENTER  # fingers go into the gap between bar and panel, then pull the bar
         return [
             Phase(h, (dx, 0.0, 0.10), CLOSE, speed=1.0, tol=0.012),
             Phase(h, (dx, 0.0, 0.0), CLOSE, speed=0.4, tol=0.006),
             Phase(h, (dx - 0.15, 0.0, 0.0), CLOSE, speed=0.35, tol=0.01, max_steps=50),
-            Phase(h, (dx - 0.15, 0.0, 0.10), CLOSE, speed=0.6, tol=0.015),
+            Phase(h, (dx - 0.15, 0.0, rise), CLOSE, speed=0.6, tol=0.015),
         ]
     return [  # push the bar from the robot's side
         Phase(h, (-0.035, 0.0, 0.10), CLOSE, speed=1.0, tol=0.012),
         Phase(h, (-0.035, 0.0, 0.0), CLOSE, speed=0.4, tol=0.006),
         Phase(h, (push, 0.0, 0.0), CLOSE, speed=0.35, tol=0.01, max_steps=50),
         Phase(h, (push - 0.03, 0.0, 0.10), CLOSE, speed=0.6, tol=0.015),
+    ]
+
+
+def _yaw_of(task: Task, name: str) -> float:
+    r = task.entity(name).region
+    return 0.5 * (r.yaw[0] + r.yaw[1])
+
+
+def _rot(yaw: float, x: float, y: float) -> tuple[float, float]:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return c * x - s * y, s * x + c * y
+
+
+DOOR_PULL = (0.3, 0.6, 0.9, 1.2)  # radians: where the hooked handle is led along its arc
+DOOR_PUSH_RADIUS = 0.15  # hinge -> where the closing push meets the door's outer face
+
+
+def _door(scene, task: Task, fixture: str, open_: bool, start: float) -> list[Phase]:
+    """A hinged door (the microwave's), from its pivot site on the hinge line, every offset turned by
+    the fixture's yaw. Open: the closed fingers go down into the gap behind the handle bar (the
+    drawer's hook, the jaw along the door) and lead it along its arc. Close: the fingers press the
+    door's outer face at ``DOOR_PUSH_RADIUS`` and sweep it shut from ``start``."""
+    j = categories.FIXTURES[task.entity(fixture).category].joint
+    p = scene.entities[fixture].pivot_site
+    yaw = _yaw_of(task, fixture)
+    hx, hy = j.pos[0], j.pos[1]
+
+    def at(theta: float, x: float, y: float, dz: float) -> tuple[float, float, float]:
+        """A point given in the closed door's frame (fixture frame, relative to the hinge) with the door at ``theta``."""
+        wx, wy = _rot(yaw - theta, x, y)  # the door turns about -z
+        return (wx, wy, dz)
+
+    grip_yaw = lambda theta: _fold(yaw + 0.5 * math.pi - theta)  # the jaw along the door
+    if open_:
+        gx, gy = j.handle[0] - hx, j.handle[1] + categories.DRAWER_GAP_CENTER - hy  # the gap behind the bar
+        phases = [
+            Phase(p, at(0.0, gx, gy, 0.10), CLOSE, speed=1.0, tol=0.012, yaw=grip_yaw(0.0)),
+            Phase(p, at(0.0, gx, gy, 0.0), CLOSE, speed=0.4, tol=0.006, yaw=grip_yaw(0.0)),
+        ]
+        phases += [Phase(p, at(t, gx, gy, 0.0), CLOSE, speed=0.3, tol=0.01, max_steps=30, yaw=grip_yaw(t)) for t in DOOR_PULL]
+        return phases + [Phase(p, at(DOOR_PULL[-1], gx, gy - 0.03, 0.10), CLOSE, speed=0.6, tol=0.015, yaw=grip_yaw(DOOR_PULL[-1]))]
+    face = j.moving_parts[0].size[1]  # the door's half thickness: its outer face is this far out of the hinge line
+    r = DOOR_PUSH_RADIUS
+    angles = [start - k * 0.3 for k in range(1, 20) if start - k * 0.3 > 0.0] + [0.0]
+    phases = [
+        Phase(p, at(start, r, -face - 0.05, 0.10), CLOSE, speed=1.0, tol=0.012, yaw=grip_yaw(start)),
+        Phase(p, at(start, r, -face - 0.03, 0.0), CLOSE, speed=0.4, tol=0.008, yaw=grip_yaw(start)),
+    ]
+    phases += [Phase(p, at(t, r, -face + 0.004, 0.0), CLOSE, speed=0.3, tol=0.01, max_steps=30, yaw=grip_yaw(t))
+               for t in angles]
+    return phases + [Phase(p, at(0.0, r, -face - 0.04, 0.10), CLOSE, speed=0.6, tol=0.015, yaw=grip_yaw(0.0))]
+
+
+def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
+    """Pick ``obj`` and put it In a container closed above (``front_entry``: the microwave's cavity, a
+    shelf's compartment): carried to 12 cm in front of the opening, lowered to just above the floor,
+    slid in horizontally to the centre, released, and the hand backs out (only the finger pads
+    collide, so the hand may pass a roof or board). The jaw lies across the opening; a box too long
+    for the jaw (a standing book) is gripped across its short side with the jaw along the way in,
+    so that its face lies across the opening."""
+    o, t = scene.entities[obj], scene.entities[target]
+    oc, tc = categories.OBJECTS[o.category], categories.FIXTURES[t.category]
+    g, yaw = oc.grasp_height, _yaw_of(task, target)
+    front = -tc.inner_half[1]  # the opening (fixture frame: the open side is -y)
+    z = tc.floor + oc.base_offset + g + (0.015 if long_grasp(oc) else 0.008)
+    out = lambda dz: (*_rot(yaw, 0.0, front - 0.12), dz)
+    inside = (*_rot(yaw, 0.0, 0.0), z)
+    jaw = _fold(yaw + (0.0 if long_grasp(oc) else 0.5 * math.pi))
+    pick = dict(yaw=jaw)
+    if long_grasp(oc):
+        hx, hy = categories.half_extents(oc)
+        pick = dict(align_yaw=True, long_grasp=True, turn=0.5 * math.pi if hx >= hy else 0.0, yaw=jaw)
+    return [
+        Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
+        Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
+        Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
+        Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015, yaw=jaw),
+        Phase(t.site, out(z + 0.12), CLOSE, speed=0.8, tol=0.012, yaw=jaw),
+        Phase(t.site, out(z), CLOSE, speed=0.4, tol=0.008, yaw=jaw),
+        Phase(t.site, inside, CLOSE, speed=0.3, tol=0.008, yaw=jaw),
+        Phase(t.site, inside, OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=jaw),
+        Phase(t.site, out(z), OPEN, speed=0.4, tol=0.012, yaw=jaw),
+        Phase(t.site, out(z + 0.12), OPEN, speed=0.6, tol=0.02, yaw=jaw),
     ]
 
 
@@ -256,13 +345,19 @@ def phases_for(scene, task: Task) -> list[Phase]:
     phases: list[Phase] = []
     for atom in goal:
         pred, args = atom.predicate, atom.args
-        if pred in ("On", "In"):
+        if pred == "In" and getattr(categories.lookup(task.entity(args[1]).category), "front_entry", False):
+            phases += _into_cavity(scene, task, args[0], args[1])
+        elif pred in ("On", "In"):
             slot = slots.get(args[0]) or compartment_slot(task, atom)
             phases += _pick_and_place(scene, args[0], args[1], into=pred == "In", slot=slot)
         elif pred in ("Open", "Close"):
             e = task.entity(args[0])
             joint = categories.FIXTURES[e.category].joint
-            phases += _drawer(scene, args[0], open_=pred == "Open", start=joint.default if e.joint_init is None else e.joint_init)
+            start = joint.default if e.joint_init is None else e.joint_init
+            if joint.role == "door":
+                phases += _door(scene, task, args[0], open_=pred == "Open", start=start)
+            else:
+                phases += _drawer(scene, args[0], open_=pred == "Open", start=start)
         else:
             e = task.entity(args[0])
             joint = categories.FIXTURES[e.category].joint

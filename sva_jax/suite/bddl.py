@@ -308,6 +308,7 @@ PARTS = {
     cabinet: {f"{level}_region": f"{cabinet}_{level}_drawer" for level in categories.CABINET3_SLOTS}
     for cabinet in ("wooden_cabinet3", "white_cabinet3")
 }
+PARTS["wooden_two_layer_shelf"] = {f"{lv}_region": f"wooden_two_layer_shelf_{lv}_compartment" for lv in ("top", "bottom")}
 PARTS["desk_caddy"] = {f"{side}_contain_region": f"desk_caddy_{side}_compartment" for side in categories.CADDY_COMPARTMENTS}
 _CABINET_REGIONS = {"top_side": "support", **{r: "part" for r in PARTS["wooden_cabinet3"]}}
 REGION_ROLES = {
@@ -317,14 +318,10 @@ REGION_ROLES = {
     "plate": {},
     "wooden_cabinet3": _CABINET_REGIONS,
     "white_cabinet3": _CABINET_REGIONS,
-    "wooden_two_layer_shelf": {"top_side": "support"},
-    "microwave": {}, "wine_rack": {}, "desk_caddy": {r: "part" for r in PARTS["desk_caddy"]},
+    "wooden_two_layer_shelf": {"top_side": "support", "top_region": "part", "bottom_region": "part"},
+    "microwave": {"top_side": "support", "heating_region": "container"}, "wine_rack": {}, "desk_caddy": {r: "part" for r in PARTS["desk_caddy"]},
 }
 REGION_UNSUPPORTED = {
-    ("wooden_two_layer_shelf", "top_region"): "the shelf proxy is a solid block: its compartments are not modelled",
-    ("wooden_two_layer_shelf", "bottom_region"): "the shelf proxy is a solid block: its compartments are not modelled",
-    ("microwave", "heating_region"): "the microwave proxy is a solid block: its door and inside are not modelled",
-    ("microwave", "top_side"): "the microwave proxy's top is not a support here",
     ("wine_rack", "top_region"): "the wine rack proxy is a solid block: its bottle slots are not modelled",
 }
 
