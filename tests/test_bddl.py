@@ -334,7 +334,11 @@ def test_caddy_compartments_hold_a_standing_book_along_them():
     assert not holds(centre["front"] + up, 0.5 * np.pi)  # in another compartment
     assert not holds(centre["back"] + up + [0.0, 0.0, 0.1], 0.5 * np.pi)  # above it
     slot = expert_lib.compartment_slot(t, t.goal[0])
-    assert slot[:2] == (0.0, 0.0) and abs(abs(slot[2]) - 0.5 * np.pi) < 1e-9  # the jaw along x, the book along y
+    # the back compartment runs along world y: the book's long side across the gripper's yaw, so yaw 0
+    # (not pi: LIBERO's book starts at -90..-45 degrees, gripped at 0..45)
+    assert slot == (0.0, 0.0, pytest.approx(0.0, abs=1e-9))
+    left = Atom("In", ("black_book_1", "desk_caddy_1_left_contain_region"))
+    assert expert_lib.compartment_slot(t, left)[2] == pytest.approx(0.5 * np.pi)  # along x: a quarter turn
     phases = expert_lib.phases_for(sc, t)
     assert phases[4].anchor == sc.entities[back].site and all(p.yaw == slot[2] for p in phases[3:8])
 
@@ -589,3 +593,30 @@ def test_expert_solves_new_libero_goals_in_mjx(suite, name, moved):
     for obj in moved:  # every object the goal moves has left its placement region
         e, pos = task.entity(obj), np.asarray(data.xpos[env.scene.entities[obj].body])
         assert not (e.region.x[0] <= pos[0] <= e.region.x[1] and e.region.y[0] <= pos[1] <= e.region.y[1]), obj
+
+
+@pytest.mark.slow
+def test_expert_puts_a_bowl_in_the_bottom_drawer_and_closes_it_in_mjx():
+    """A drawer end to end in MJX, one world: the bowl dropped into the open bottom drawer under the
+    two closed ones, then the drawer pushed shut with the bowl in it (one MJX compile)."""
+    from sva_jax.sim import env as env_lib
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates, rollout
+
+    task = next(t for t in get_suite("libero10") if t.name == BOTTOM_DRAWER[:-5])
+    env = env_lib.TabletopEnv([task], env_lib.EnvConfig(render=False))
+    tb, plans = env.task_batch([0]), expert_lib.plan_batch(env, [0])
+
+    @jax.jit
+    def run(keys, tb, plans):
+        return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=task.max_steps)
+
+    final, _ = run(jax.random.split(jax.random.PRNGKey(0), 1), tb, plans)
+    assert bool(final.success[0]), int(final.step[0])
+    data = jax.tree.map(lambda x: x[0], final.data)
+    assert np.asarray(predicates.atom_values(predicates.goal_arrays(env.scene, task), data))[:2].all()
+    drawer = env.scene.entities["white_cabinet_1_bottom_region"]
+    bowl = np.asarray(data.xpos[env.scene.entities["akita_black_bowl_1"].body])
+    cabinet = np.asarray(data.xpos[env.scene.entities["white_cabinet_1"].body])
+    assert float(data.qpos[drawer.qpos_adr]) < 0.03  # shut ...
+    assert abs(bowl[0] - cabinet[0]) < 0.1 and abs(bowl[1] - cabinet[1]) < 0.12  # ... with the bowl inside the cabinet

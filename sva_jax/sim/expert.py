@@ -171,9 +171,11 @@ def row_slots(task: Task) -> dict[str, tuple[float, float, float]]:
 
 def compartment_slot(task: Task, atom) -> tuple[float, float, float] | None:
     """Where ``atom`` (In a caddy's compartment) releases its object: (0, 0, gripper yaw) at the
-    compartment's centre, the jaw across the compartment's long side, so that a box gripped across
-    its long side (a standing book) goes in with its face along the compartment; None for any other
-    atom. Drawers are dropped into at their site like any container."""
+    compartment's centre, the yaw putting a box gripped across its long side (a standing book) with
+    its long side along the compartment: as in a row, the long side lies across the gripper's yaw.
+    Of the two such yaws (a half turn apart, the same footprint) the one nearer the object's grasp
+    at the middle of its start yaws, so that the carry turns it by at most a quarter turn. None for
+    any other atom. Drawers are dropped into at their site like any container."""
     if atom.predicate != "In":
         return None
     t = task.entity(atom.args[1])
@@ -181,7 +183,11 @@ def compartment_slot(task: Task, atom) -> tuple[float, float, float] | None:
     if not (getattr(c, "part", False) and c.joint is None and c.container):
         return None
     along = 0.0 if c.inner_half[0] >= c.inner_half[1] else 0.5 * math.pi
-    return (0.0, 0.0, _fold(0.5 * (t.region.yaw[0] + t.region.yaw[1]) + along))
+    carry = 0.5 * (t.region.yaw[0] + t.region.yaw[1]) + along + 0.5 * math.pi
+    o = task.entity(atom.args[0])
+    hx, hy = categories.half_extents(categories.OBJECTS[o.category])
+    grasp = 0.5 * (o.region.yaw[0] + o.region.yaw[1]) + (0.5 * math.pi if hx >= hy else 0.0)
+    return (0.0, 0.0, carry + math.pi * round((grasp - carry) / math.pi))
 
 
 def _drawer(scene, fixture: str, open_: bool, start: float = 0.0) -> list[Phase]:

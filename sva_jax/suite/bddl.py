@@ -13,7 +13,10 @@ error, both naming the file and the field:
 A goal On a region of the table ("to the right of the plate") targets an
 area entity named like the region (category ``table_area``: no geoms, its box
 is the region's ``:ranges``). A stack (On an object that is itself placed) is
-solved bottom first by the expert.
+solved bottom first by the expert. A region that is a part of a fixture with
+its own joint or box (a cabinet's drawer, a caddy's or shelf's compartment;
+:data:`PARTS`) is an entity of its own named like the region
+(``wooden_cabinet_1_top_region``), standing where its fixture stands.
 
 Frames. LIBERO samples a region ``(:ranges ((x_min y_min x_max y_max)))``
 relative to the workspace offset, which for its kitchen table is (0, 0, 0.90):
