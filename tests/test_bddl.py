@@ -129,6 +129,8 @@ def test_unbalanced_parenthesis(tmp_path):
     [
         ("libero90", "KITCHEN_SCENE7_put_the_white_bowl_on_the_plate.bddl", ":init",
          "(On white_bowl_1 microwave_1_top_side): only placements on the table"),
+        ("libero90", "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_under_the_cabinet_shelf.bddl", ":goal",
+         "wooden_two_layer_shelf_1_bottom_region: the shelf proxy is a solid block"),
         ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl", ":goal",
          "wine_rack_1_top_region: the wine rack proxy is a solid block: its bottle slots are not modelled"),
     ],
@@ -404,43 +406,6 @@ def test_microwave_door_opens_on_its_hinge_and_holds_what_is_put_inside():
             np.testing.assert_allclose(pivot + opening[1 + k].offset, gap, atol=1e-6)
     plan = expert_lib.phases_for(sc, t)
     assert plan[0].anchor == sc.entities["white_yellow_mug_1"].site and plan[10].anchor == mw.pivot_site  # in, then shut
-
-
-SHELF_UNDER = "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_under_the_cabinet_shelf.bddl"
-
-
-def test_shelf_compartments_take_a_standing_book_through_the_front():
-    """The two-layer shelf: two compartments (entities named like LIBERO's regions) one above the
-    other, In holds on the right board only, and the expert slides the book in from the open side
-    at the compartment's height, its face across the opening."""
-    from sva_jax.sim import expert as expert_lib
-    from sva_jax.sim import predicates
-
-    t = bddl.to_task(bddl.parse(_bundled("libero90", SHELF_UNDER)))
-    bottom, top = "wooden_two_layer_shelf_1_bottom_region", "wooden_two_layer_shelf_1_top_region"
-    assert t.goal == (Atom("In", ("yellow_book_1", bottom)),)
-    assert {e.name for e in t.fixtures} == {"wooden_two_layer_shelf_1", top, bottom}
-    sc = scene_lib.build_scene([t])
-    d = mujoco.MjData(sc.mj_model)
-    mujoco.mj_kinematics(sc.mj_model, d)
-    floor = {n: np.array(d.xpos[sc.entities[n].body]) for n in (bottom, top)}
-    assert floor[top][2] - floor[bottom][2] == pytest.approx(categories.SHELF_BOARDS[1] - categories.SHELF_BOARDS[0])
-    goal = predicates.goal_arrays(sc, t)
-    up = np.array([0.0, 0.0, categories.OBJECTS["yellow_book"].base_offset])
-    holds = lambda p: bool(predicates.atom_values(goal, _forward_yaw(sc, "yellow_book_1", p, 0.0))[0])
-    assert holds(floor[bottom] + up)
-    assert not holds(floor[top] + up)  # the other compartment
-    assert not holds(floor[bottom] + up + [0.0, -0.15, 0.0])  # in front of the shelf
-    phases = expert_lib.phases_for(sc, t)
-    site = sc.entities[bottom].site
-    inside = next(p for p in phases if p.anchor == site and p.offset[:2] == (0.0, 0.0))
-    outside = next(p for p in phases if p.anchor == site)
-    assert outside.offset[1] < -0.15 and inside.offset[2] == pytest.approx(outside.offset[2] - 0.12)  # from the front (-y)
-    book = categories.OBJECTS["yellow_book"]
-    bottom_edge = inside.offset[2] - book.grasp_height - book.base_offset  # the book's bottom above the board
-    assert 0.0 < bottom_edge < 0.03 and bottom_edge + 2 * book.top_height < categories.FIXTURES[
-        "wooden_two_layer_shelf_bottom_compartment"].rim_height  # clear of the board above
-    assert phases[0].long_grasp and phases[0].yaw == 0.0  # across the book's thickness, the jaw along the way in
 
 
 def test_stack_cycle_is_refused(tmp_path):

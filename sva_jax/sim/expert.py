@@ -269,12 +269,12 @@ def _door(scene, task: Task, fixture: str, open_: bool, start: float) -> list[Ph
 
 
 def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
-    """Pick ``obj`` and put it In a container closed above (``front_entry``: the microwave's cavity, a
-    shelf's compartment): carried to 12 cm in front of the opening, lowered to just above the floor,
-    slid in horizontally to the centre, released, and the hand backs out (only the finger pads
-    collide, so the hand may pass a roof or board). The jaw lies across the opening; a box too long
-    for the jaw (a standing book) is gripped across its short side with the jaw along the way in,
-    so that its face lies across the opening."""
+    """Pick ``obj`` and put it In a container closed above (``front_entry``: the microwave's cavity):
+    picked from above the container's top (an open door stands beside it), carried to 12 cm in front
+    of the opening, lowered to just above the floor, slid in horizontally to the centre, released,
+    and the hand backs out (only the finger pads collide, so the hand may pass a roof). The jaw lies
+    across the opening; a box too long for the jaw (a standing book) is gripped across its short
+    side with the jaw along the way in, so that its face lies across the opening."""
     o, t = scene.entities[obj], scene.entities[target]
     oc, tc = categories.OBJECTS[o.category], categories.FIXTURES[t.category]
     g, yaw = oc.grasp_height, _yaw_of(task, target)
@@ -287,8 +287,9 @@ def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
     if long_grasp(oc):
         hx, hy = categories.half_extents(oc)
         pick = dict(align_yaw=True, long_grasp=True, turn=0.5 * math.pi if hx >= hy else 0.0, yaw=jaw)
+    high = max(g + 0.09, tc.top_height + 0.05 - oc.base_offset)  # the first run found the way down brushing the open door shut
     return [
-        Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
+        Phase(o.site, (0.0, 0.0, high), OPEN, speed=1.0, tol=0.012, **pick),
         Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
         Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
         Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015, yaw=jaw),

@@ -96,8 +96,8 @@ class FixtureCategory:
     part_pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
     drop: tuple[float, float, float] = (0.0, 0.0, 0.0)
     clearance: float = 0.0
-    # A container closed above (the microwave's cavity, a shelf's compartment): things go In it
-    # horizontally through its open -y side, at ``floor`` (its floor's top above the body origin).
+    # A container closed above (the microwave's cavity): things go In it horizontally through its
+    # open -y side, at ``floor`` (its floor's top above the body origin).
     front_entry: bool = False
     floor: float = 0.0
 
@@ -345,29 +345,10 @@ for _colour, _rgba in (("wooden", WOOD), ("white", WHITE)):
             drop=(-_INNER3[0] + 0.04, 0.0, 0.0), clearance=CABINET3_TOP - _floor,
         )
 
-# LIBERO's two-layer shelf, open towards -y at yaw 0 (LIBERO's files turn it to face the table's
-# centre: yaw 0 at +y, pi at -y): 24 cm wide, 18 cm deep, three boards 18 cm apart (a standing book,
-# 14 cm, goes in upright), two side walls and a back. Its two compartments are entities of their own
-# (``part``: "wooden_two_layer_shelf_1_top_region", "..._bottom_region"), each owning the board it
-# stands on (what goes In it meets that board); things go in through the open front. The top board
-# is the shelf's own, a support ("top_side").
-SHELF_BOARDS = (0.0, 0.19, 0.38)  # bottom of each board above the table; boards are 1 cm thick
-SHELF_TOP = SHELF_BOARDS[-1] + 0.01
-FIXTURES["wooden_two_layer_shelf"] = FixtureCategory(
-    "wooden_two_layer_shelf",
-    (Part("box", (0.12, 0.09, 0.005), (0.0, 0.0, SHELF_TOP - 0.005), WOOD),  # top board
-     Part("box", (0.005, 0.09, 0.5 * SHELF_TOP), (0.115, 0.0, 0.5 * SHELF_TOP), WOOD),  # side walls
-     Part("box", (0.005, 0.09, 0.5 * SHELF_TOP), (-0.115, 0.0, 0.5 * SHELF_TOP), WOOD),
-     Part("box", (0.11, 0.005, 0.5 * SHELF_TOP), (0.0, 0.085, 0.5 * SHELF_TOP), WOOD)),  # back
-    footprint_radius=0.15, support=True, support_radius=0.06, top_height=SHELF_TOP,
+FIXTURES["wooden_two_layer_shelf"] = FixtureCategory(  # a solid block: its two compartments are not modelled
+    "wooden_two_layer_shelf", (Part("box", (0.09, 0.12, 0.1), (0.0, 0.0, 0.1), WOOD),),
+    footprint_radius=0.15, support=True, support_radius=0.06, top_height=0.2,
 )
-for _level, _board in (("bottom", SHELF_BOARDS[0]), ("top", SHELF_BOARDS[1])):
-    FIXTURES[f"wooden_two_layer_shelf_{_level}_compartment"] = FixtureCategory(
-        f"wooden_two_layer_shelf_{_level}_compartment",
-        (Part("box", (0.12, 0.09, 0.005), (0.0, 0.005, -0.005), WOOD),),  # its board, under its origin
-        footprint_radius=0.0, part=True, part_pos=(0.0, -0.005, _board + 0.01), container=True,
-        inner_half=(0.11, 0.085), rim_height=SHELF_BOARDS[1] - SHELF_BOARDS[0] - 0.01, front_entry=True,
-    )
 
 # Fixtures that LIBERO's scenes hold but whose insides no supported task uses yet: solid blocks of
 # about their size (boxes: they collide with the fingers only). What they cannot do (a door, a
@@ -389,7 +370,7 @@ MICROWAVE_FLOOR = 0.02  # the cavity's floor top above the table
 _GREY = (0.85, 0.85, 0.85, 1.0)
 _DOOR = Joint(
     kind="hinge", role="door", axis=(0.0, 0.0, -1.0), pos=MICROWAVE_HINGE, range=(0.0, 1.9),
-    default=0.0, on_threshold=0.9, off_threshold=0.1, damping=0.5,
+    default=0.0, on_threshold=0.9, off_threshold=0.1, damping=1.5,
     moving_parts=(
         Part("box", (0.115, 0.005, 0.085), (-0.015, -0.105, 0.09), (0.3, 0.32, 0.35, 1.0)),  # door, x -0.13 .. 0.10
         Part("box", (0.03, 0.007, 0.007), (0.06, -0.154, 0.09), STEEL),  # handle bar
