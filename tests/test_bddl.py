@@ -438,6 +438,10 @@ def test_expert_limit_reason_in_coverage():
     cov = libero.coverage("libero90")
     reason = cov["KITCHEN_SCENE3_put_the_frying_pan_on_the_stove.bddl"]
     assert reason.startswith("(expert) chefmate_8_frypan_1") and "wide" in reason
+    # the caddy's compartments are modelled (see the caddy test), the expert's carry into them is not yet reliable
+    reason = cov["STUDY_SCENE2_pick_up_the_book_and_place_it_in_the_left_compartment_of_the_caddy.bddl"]
+    assert reason.startswith("(expert) desk_caddy_1_left_contain_region") and "compartment" in reason
+    assert cov["STUDY_SCENE1_pick_up_the_yellow_and_white_mug_and_place_it_to_the_right_of_the_caddy.bddl"] == "ok"
 
 
 # --------------------------------------------------------------------- suites

@@ -257,10 +257,12 @@ def _door(scene, task: Task, fixture: str, open_: bool, start: float) -> list[Ph
         phases += [Phase(p, at(t, gx, gy, 0.0), CLOSE, speed=0.3, tol=0.01, max_steps=30, yaw=grip_yaw(t)) for t in DOOR_PULL]
         return phases + [Phase(p, at(DOOR_PULL[-1], gx, gy - 0.03, 0.10), CLOSE, speed=0.6, tol=0.015, yaw=grip_yaw(DOOR_PULL[-1]))]
     face = j.moving_parts[0].size[1]  # the door's half thickness: its outer face is this far out of the hinge line
+    # come down beside the door from above its top edge (the hand may come from inside the cavity)
+    over = j.moving_parts[0].pos[2] + j.moving_parts[0].size[2] - j.pos[2] + 0.065
     r = DOOR_PUSH_RADIUS
     angles = [start - k * 0.3 for k in range(1, 20) if start - k * 0.3 > 0.0] + [0.0]
     phases = [
-        Phase(p, at(start, r, -face - 0.05, 0.10), CLOSE, speed=1.0, tol=0.012, yaw=grip_yaw(start)),
+        Phase(p, at(start, r, -face - 0.05, over), CLOSE, speed=1.0, tol=0.012, yaw=grip_yaw(start)),
         Phase(p, at(start, r, -face - 0.03, 0.0), CLOSE, speed=0.4, tol=0.008, yaw=grip_yaw(start)),
     ]
     phases += [Phase(p, at(t, r, -face + 0.004, 0.0), CLOSE, speed=0.3, tol=0.01, max_steps=30, yaw=grip_yaw(t))
@@ -298,7 +300,8 @@ def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
         Phase(t.site, inside, CLOSE, speed=0.3, tol=0.008, yaw=jaw),
         Phase(t.site, inside, OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=jaw),
         Phase(t.site, out(z), OPEN, speed=0.4, tol=0.012, yaw=jaw),
-        Phase(t.site, out(z + 0.12), OPEN, speed=0.6, tol=0.02, yaw=jaw),
+        # up above the container's top: the way on (to its door) must pass over the open door
+        Phase(t.site, out(max(z + 0.12, tc.top_height + 0.05)), OPEN, speed=0.6, tol=0.02, yaw=jaw),
     ]
 
 
