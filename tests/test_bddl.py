@@ -342,7 +342,10 @@ def test_caddy_compartments_hold_a_standing_book_along_them():
     left = Atom("In", ("black_book_1", "desk_caddy_1_left_contain_region"))
     assert expert_lib.compartment_slot(t, left)[2] == pytest.approx(0.5 * np.pi)  # along x: a quarter turn
     phases = expert_lib.phases_for(sc, t)
-    assert phases[4].anchor == sc.entities[back].site and all(p.yaw == slot[2] for p in phases[3:8])
+    assert phases[4].anchor == sc.entities[back].site and all(p.yaw == slot[2] for p in phases[3:9])
+    book_site = sc.entities["black_book_1"].site
+    assert phases[5].held == book_site and phases[5].offset == phases[4].offset  # centred over it before going down
+    assert phases[6].held == book_site and phases[6].offset[2] < phases[5].offset[2]
 
 
 def _forward_yaw(sc, name, pos, yaw):

@@ -96,7 +96,8 @@ def long_grasp(category: categories.ObjectCategory) -> bool:
     return any(p.kind == "box" and p.collide for p in category.parts) and 2 * max(hx, hy) > MAX_GRASP_SPAN
 
 
-def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float, float, float] | None = None) -> list[Phase]:
+def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float, float, float] | None = None,
+                    settle: bool = False) -> list[Phase]:
     """Pick ``obj`` and release it On / In ``target``: at the target's centre, or with ``slot`` =
     (dx, dy, yaw) at that world offset with the gripper at that yaw (a row, see :func:`row_slots`):
     the jaw across the row, so that opening it never reaches a neighbour, and a box gripped
@@ -131,12 +132,17 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
     dx, dy, yaw = slot
     hx, hy = categories.half_extents(oc)
     grip = dict(align_yaw=boxy, long_grasp=boxy, turn=0.5 * math.pi if hx >= hy else 0.0, yaw=yaw)
+    high = max(above + ROW_CLEARANCE, g + 0.14)
+    # settle: the held object's centre brought over the slot before going down (a compartment is only
+    # 1 cm wider than a book each way; the first runs found books off-centre in the jaw landing on a wall)
+    over = [Phase(t.site, (dx, dy, high), CLOSE, speed=0.3, tol=0.003, min_steps=6, yaw=yaw, held=o.site)] if settle else []
     return [
         Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **grip),
         Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **grip),
         Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **grip),
         Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015, yaw=yaw),
-        Phase(t.site, (dx, dy, max(above + ROW_CLEARANCE, g + 0.14)), CLOSE, speed=0.8, tol=0.012, yaw=yaw),
+        Phase(t.site, (dx, dy, high), CLOSE, speed=0.8, tol=0.012, yaw=yaw),
+        *over,
         # The held object's centre, not the TCP, is brought over the slot (it may sit off-centre in the jaw).
         Phase(t.site, (dx, dy, release), CLOSE, speed=0.3, tol=0.004, min_steps=6, yaw=yaw, held=o.site),
         Phase(t.site, (dx, dy, release), OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=yaw),
@@ -358,8 +364,9 @@ def phases_for(scene, task: Task) -> list[Phase]:
         if pred == "In" and getattr(categories.lookup(task.entity(args[1]).category), "front_entry", False):
             phases += _into_cavity(scene, task, args[0], args[1])
         elif pred in ("On", "In"):
-            slot = slots.get(args[0]) or compartment_slot(task, atom)
-            phases += _pick_and_place(scene, args[0], args[1], into=pred == "In", slot=slot)
+            compartment = compartment_slot(task, atom)
+            slot = slots.get(args[0]) or compartment
+            phases += _pick_and_place(scene, args[0], args[1], into=pred == "In", slot=slot, settle=compartment is not None)
         elif pred in ("Open", "Close"):
             e = task.entity(args[0])
             joint = categories.FIXTURES[e.category].joint
