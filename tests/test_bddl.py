@@ -1,5 +1,6 @@
 """BDDL reader and the libero10 / libero90 suites: parsing, mapping, errors, coverage, scene builds."""
 
+import dataclasses
 import os
 import types
 
@@ -67,9 +68,15 @@ def test_to_task_cabinet_yaw_joint_init_and_top_side():
     cab = t.entity("wooden_cabinet_1")
     # LIBERO turns its cabinet by pi to face the robot; our proxy faces the robot at yaw 0.
     np.testing.assert_allclose(cab.region.yaw, (0.0, 0.0), atol=1e-12)
-    joint = categories.FIXTURES["wooden_cabinet"].joint
-    assert joint.on_threshold <= cab.joint_init <= joint.range[1]  # (Open wooden_cabinet_1_top_region)
-    assert t.goal == (Atom("Close", ("wooden_cabinet_1",)), Atom("On", ("akita_black_bowl_1", "wooden_cabinet_1")))
+    # Its three drawers are entities of their own, named like LIBERO's regions, where the cabinet stands.
+    drawers = [f"wooden_cabinet_1_{level}_region" for level in ("top", "middle", "bottom")]
+    assert [e.name for e in t.fixtures] == ["wooden_cabinet_1", *drawers]
+    assert all(t.entity(n).region == cab.region and categories.is_part(t.entity(n).category) for n in drawers)
+    top = t.entity(drawers[0])
+    joint = categories.FIXTURES[top.category].joint
+    assert joint.on_threshold <= top.joint_init <= joint.range[1]  # (Open wooden_cabinet_1_top_region)
+    assert t.entity(drawers[2]).joint_init is None and cab.joint_init is None
+    assert t.goal == (Atom("Close", (drawers[0],)), Atom("On", ("akita_black_bowl_1", "wooden_cabinet_1")))
     # LIBERO's white cabinet already faces the robot at yaw 0 (its files leave it at 0).
     white = bddl.to_task(bddl.parse(_bundled("libero90", "KITCHEN_SCENE5_close_the_top_drawer_of_the_cabinet.bddl")))
     np.testing.assert_allclose(white.entity("white_cabinet_1").region.yaw, (0.0, 0.0), atol=1e-12)
@@ -120,20 +127,12 @@ def test_unbalanced_parenthesis(tmp_path):
 @pytest.mark.parametrize(
     "suite, name, field, reason",
     [
-        ("libero10", "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it.bddl", ":init",
-         "(Open microwave_1): microwave_1 has no articulation in our proxy"),
         ("libero90", "KITCHEN_SCENE7_put_the_white_bowl_on_the_plate.bddl", ":init",
          "(On white_bowl_1 microwave_1_top_side): only placements on the table"),
-        ("libero10", "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy.bddl", ":goal",
-         "desk_caddy_1_back_contain_region: the desk caddy proxy is a solid block: its compartments are not modelled"),
-        ("libero90", "KITCHEN_SCENE1_open_the_bottom_drawer_of_the_cabinet.bddl", ":goal",
-         "wooden_cabinet_1_bottom_region: the cabinet proxy has one drawer"),
-        ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl", ":init",
-         "white_cabinet_1_bottom_region: the cabinet proxy has one drawer"),
         ("libero90", "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_under_the_cabinet_shelf.bddl", ":goal",
          "wooden_two_layer_shelf_1_bottom_region: the shelf proxy is a solid block"),
-        ("libero90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it.bddl", ":goal",
-         "putting things in a drawer is not modelled"),
+        ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl", ":goal",
+         "wine_rack_1_top_region: the wine rack proxy is a solid block: its bottle slots are not modelled"),
     ],
 )
 def test_unsupported_file_names_reason(suite, name, field, reason):
@@ -247,6 +246,171 @@ def test_stack_is_built_bottom_first_and_bowls_support():
     assert not bool(predicates.atom_values(goal, d)[0])  # beside it
 
 
+BOTTOM_DRAWER = "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it.bddl"
+
+
+def test_drawer_holds_what_is_put_in_it_and_opens_on_its_own():
+    """A cabinet's drawer: In is tested in its moving box (so a closed drawer carries what it holds),
+    each drawer has its own joint, what goes In is paired with the drawer's box, and the expert drops
+    into the open drawer's front part and pushes it shut from its (wider) initial opening."""
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates
+
+    t = bddl.to_task(bddl.parse(_bundled("libero10", BOTTOM_DRAWER)))
+    drawer = "white_cabinet_1_bottom_region"
+    assert t.goal == (Atom("Close", (drawer,)), Atom("In", ("akita_black_bowl_1", drawer)))
+    assert t.entity(drawer).joint_init == pytest.approx(0.14)  # (Open white_cabinet_1_bottom_region)
+    sc = scene_lib.build_scene([t])
+    m, e = sc.mj_model, sc.entities[drawer]
+    others = [sc.entities[f"white_cabinet_1_{lv}_region"] for lv in ("top", "middle")]
+    assert len({e.qpos_adr, *(o.qpos_adr for o in others)}) == 3  # three joints
+    geom = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+    pairs = {frozenset((int(a), int(b))) for a, b in zip(m.pair_geom1, m.pair_geom2)}
+    floor = next(k for k, p in enumerate(categories.FIXTURES[t.entity(drawer).category].joint.moving_parts) if p.pairs_only)
+    assert frozenset((geom("akita_black_bowl_1_geom0"), geom(f"{drawer}_moving{floor}"))) in pairs
+    goal = predicates.goal_arrays(sc, t)
+    bowl = categories.OBJECTS["akita_black_bowl"]
+
+    def values(opening, dx=0.0, dz=0.0, drop_at=0.14):
+        d = mujoco.MjData(m)
+        d.qpos[:] = sc.home_qpos
+        d.qpos[e.qpos_adr] = drop_at
+        mujoco.mj_kinematics(m, d)
+        drop = np.array(d.site_xpos[e.site])  # where the expert releases, with the drawer at drop_at
+        d.qpos[e.qpos_adr] = opening
+        adr = sc.entities["akita_black_bowl_1"].qpos_adr
+        d.qpos[adr : adr + 7] = (drop[0] - (opening - drop_at) + dx, drop[1], drop[2] + bowl.base_offset + dz, 1, 0, 0, 0)
+        mujoco.mj_forward(m, d)
+        fields = {k: jax.numpy.asarray(getattr(d, k)) for k in ("xpos", "xmat", "qpos", "qvel")}
+        return [bool(v) for v in predicates.atom_values(goal, types.SimpleNamespace(**fields))[:2]]
+
+    cab_x = sc.mj_model.body_pos[sc.entities["white_cabinet_1"].body][0]
+    assert values(0.14) == [False, True]  # in the open drawer: In, not Close
+    assert values(0.0) == [True, True]  # carried in as it closed
+    assert values(0.14, dx=-0.12) == [False, False]  # in front of the drawer
+    assert values(0.14, dz=0.1) == [False, False]  # above it
+    # The drop point lies in front of the cabinet and of the closed drawers' handle bars above it.
+    d = mujoco.MjData(m)
+    d.qpos[:] = sc.home_qpos
+    d.qpos[e.qpos_adr] = 0.14
+    mujoco.mj_kinematics(m, d)
+    bars = min(d.site_xpos[o.handle_site][0] for o in others)
+    assert d.site_xpos[e.site][0] < bars - 0.02 and d.site_xpos[e.site][0] < cab_x - 0.1
+    phases = expert_lib.phases_for(sc, t)
+    assert phases[0].anchor == sc.entities["akita_black_bowl_1"].site and phases[4].anchor == e.site  # In first
+    assert phases[8].anchor == e.handle_site and phases[10].offset[0] == pytest.approx(0.14)  # then push it shut
+
+
+CADDY_BACK = "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy.bddl"
+
+
+def test_caddy_compartments_hold_a_standing_book_along_them():
+    """A desk caddy's four compartments are entities of their own beside one another; In holds for
+    a book standing in one (not in its neighbour, not above it), its walls are paired with the book,
+    and the expert carries the book with its face along the compartment (the jaw across it)."""
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates
+
+    t = bddl.to_task(bddl.parse(_bundled("libero10", CADDY_BACK)))
+    sides = ("front", "back", "left", "right")
+    assert [e.name for e in t.fixtures] == ["desk_caddy_1"] + [f"desk_caddy_1_{s}_contain_region" for s in sides]
+    back = "desk_caddy_1_back_contain_region"
+    assert t.goal == (Atom("In", ("black_book_1", back)),)
+    sc = scene_lib.build_scene([t])
+    m = sc.mj_model
+    geom = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+    pairs = {frozenset((int(a), int(b))) for a, b in zip(m.pair_geom1, m.pair_geom2)}
+    assert all(frozenset((geom("black_book_1_geom0"), geom(f"{back}_geom{k}"))) in pairs for k in range(5))
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    centre = {s: np.array(d.xpos[sc.entities[f"desk_caddy_1_{s}_contain_region"].body]) for s in sides}
+    caddy = np.array(d.xpos[sc.entities["desk_caddy_1"].body])
+    # LIBERO turns the caddy by pi: its front faces the camera (+x), its right is at +y, where
+    # LIBERO's "to the right of the caddy" region lies.
+    assert centre["front"][0] > caddy[0] > centre["back"][0] and centre["right"][1] > caddy[1] > centre["left"][1]
+    goal = predicates.goal_arrays(sc, t)
+    book = categories.OBJECTS["black_book"]
+    holds = lambda p, yaw: bool(predicates.atom_values(goal, _forward_yaw(sc, "black_book_1", p, yaw))[0])
+    up = np.array([0.0, 0.0, book.base_offset])
+    assert holds(centre["back"] + up, 0.5 * np.pi)  # standing in it, its face along the compartment (world y)
+    assert not holds(centre["front"] + up, 0.5 * np.pi)  # in another compartment
+    assert not holds(centre["back"] + up + [0.0, 0.0, 0.1], 0.5 * np.pi)  # above it
+    slot = expert_lib.compartment_slot(t, t.goal[0])
+    # the back compartment runs along world y: the book's long side across the gripper's yaw, so yaw 0
+    # (not pi: LIBERO's book starts at -90..-45 degrees, gripped at 0..45)
+    assert slot == (0.0, 0.0, pytest.approx(0.0, abs=1e-9))
+    left = Atom("In", ("black_book_1", "desk_caddy_1_left_contain_region"))
+    assert expert_lib.compartment_slot(t, left)[2] == pytest.approx(0.5 * np.pi)  # along x: a quarter turn
+    phases = expert_lib.phases_for(sc, t)
+    assert phases[4].anchor == sc.entities[back].site and all(p.yaw == slot[2] for p in phases[3:9])
+    book_site = sc.entities["black_book_1"].site
+    assert phases[5].held == book_site and phases[5].offset == phases[4].offset  # centred over it before going down
+    assert phases[6].held == book_site and phases[6].offset[2] < phases[5].offset[2]
+
+
+def _forward_yaw(sc, name, pos, yaw):
+    """The predicates' fields with object ``name`` at ``pos`` turned by ``yaw`` (the rest parked)."""
+    d = mujoco.MjData(sc.mj_model)
+    d.qpos[:] = sc.home_qpos
+    adr = sc.entities[name].qpos_adr
+    d.qpos[adr : adr + 7] = (*pos, np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+    mujoco.mj_forward(sc.mj_model, d)
+    return types.SimpleNamespace(**{k: jax.numpy.asarray(getattr(d, k)) for k in ("xpos", "xmat", "qpos", "qvel")})
+
+
+MICROWAVE = "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it.bddl"
+
+
+def test_microwave_door_opens_on_its_hinge_and_holds_what_is_put_inside():
+    """The microwave: a hinged door (Open / Close on its angle, starting open as the file says), In
+    its cavity under the roof (not on the table in front, not on the roof), the mug paired with the
+    shell, and the expert's door waypoints on the handle's real arc for either yaw."""
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates
+
+    t = bddl.to_task(bddl.parse(_bundled("libero10", MICROWAVE)))
+    assert t.goal == (Atom("In", ("white_yellow_mug_1", "microwave_1")), Atom("Close", ("microwave_1",)))
+    joint = categories.FIXTURES["microwave"].joint
+    assert joint.kind == "hinge" and joint.on_threshold < t.entity("microwave_1").joint_init <= joint.range[1]
+    sc = scene_lib.build_scene([t])
+    m, mw = sc.mj_model, sc.entities["microwave_1"]
+    goal = predicates.goal_arrays(sc, t)
+
+    def values(angle, mug):
+        d = mujoco.MjData(m)
+        d.qpos[:] = sc.home_qpos
+        d.qpos[mw.qpos_adr] = angle
+        adr = sc.entities["white_yellow_mug_1"].qpos_adr
+        d.qpos[adr : adr + 7] = (*mug, 1.0, 0.0, 0.0, 0.0)
+        mujoco.mj_forward(m, d)
+        fields = {k: jax.numpy.asarray(getattr(d, k)) for k in ("xpos", "xmat", "qpos", "qvel")}
+        return [bool(v) for v in predicates.atom_values(goal, types.SimpleNamespace(**fields))[:2]]
+
+    base = np.array(m.body_pos[mw.body])
+    mug_z = categories.MICROWAVE_FLOOR + categories.OBJECTS["white_yellow_mug"].base_offset
+    assert values(0.0, base + [0.0, 0.0, mug_z]) == [True, True]  # inside, door shut
+    assert values(1.2, base + [0.0, 0.0, mug_z]) == [True, False]  # inside, door open
+    assert values(0.0, base + [0.0, -0.2, categories.OBJECTS["white_yellow_mug"].base_offset])[0] is False  # in front
+    assert values(0.0, base + [0.0, 0.0, 0.18 + 0.03])[0] is False  # on the roof
+    # The expert's hook point follows the handle on its arc, for the yaw of scene 6 (0) and of scene 7 (pi).
+    for yaw in (0.0, np.pi):
+        ty = dataclasses.replace(t, fixtures=tuple(dataclasses.replace(e, region=dataclasses.replace(e.region, yaw=(yaw, yaw)))
+                                                  for e in t.fixtures))
+        sy = scene_lib.build_scene([ty])
+        opening = expert_lib._door(sy, ty, "microwave_1", open_=True, start=0.0)
+        d = mujoco.MjData(sy.mj_model)
+        for k, angle in enumerate((0.0, *expert_lib.DOOR_PULL)):
+            d.qpos[sy.entities["microwave_1"].qpos_adr] = angle
+            mujoco.mj_kinematics(sy.mj_model, d)
+            e = sy.entities["microwave_1"]
+            handle, pivot = d.site_xpos[e.handle_site], d.site_xpos[e.pivot_site]
+            towards_door = d.xmat[sy.entities["microwave_1"].moving_body].reshape(3, 3)[:, 1]  # the door's +y
+            gap = handle + categories.DRAWER_GAP_CENTER * towards_door
+            np.testing.assert_allclose(pivot + opening[1 + k].offset, gap, atol=1e-6)
+    plan = expert_lib.phases_for(sc, t)
+    assert plan[0].anchor == sc.entities["white_yellow_mug_1"].site and plan[10].anchor == mw.pivot_site  # in, then shut
+
+
 def test_stack_cycle_is_refused(tmp_path):
     text = open(_bundled("libero90", STACK_IN_TRAY)).read()
     old = "(In akita_black_bowl_2 wooden_tray_1_contain_region)"
@@ -277,6 +441,10 @@ def test_expert_limit_reason_in_coverage():
     cov = libero.coverage("libero90")
     reason = cov["KITCHEN_SCENE3_put_the_frying_pan_on_the_stove.bddl"]
     assert reason.startswith("(expert) chefmate_8_frypan_1") and "wide" in reason
+    # the caddy's compartments are modelled (see the caddy test), the expert's carry into them is not yet reliable
+    reason = cov["STUDY_SCENE2_pick_up_the_book_and_place_it_in_the_left_compartment_of_the_caddy.bddl"]
+    assert reason.startswith("(expert) desk_caddy_1_left_contain_region") and "compartment" in reason
+    assert cov["STUDY_SCENE1_pick_up_the_yellow_and_white_mug_and_place_it_to_the_right_of_the_caddy.bddl"] == "ok"
 
 
 # --------------------------------------------------------------------- suites
@@ -379,3 +547,30 @@ def test_expert_solves_new_libero_goals_in_mjx(suite, name, moved):
     for obj in moved:  # every object the goal moves has left its placement region
         e, pos = task.entity(obj), np.asarray(data.xpos[env.scene.entities[obj].body])
         assert not (e.region.x[0] <= pos[0] <= e.region.x[1] and e.region.y[0] <= pos[1] <= e.region.y[1]), obj
+
+
+@pytest.mark.slow
+def test_expert_puts_a_bowl_in_the_bottom_drawer_and_closes_it_in_mjx():
+    """A drawer end to end in MJX, one world: the bowl dropped into the open bottom drawer under the
+    two closed ones, then the drawer pushed shut with the bowl in it (one MJX compile)."""
+    from sva_jax.sim import env as env_lib
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates, rollout
+
+    task = next(t for t in get_suite("libero10") if t.name == BOTTOM_DRAWER[:-5])
+    env = env_lib.TabletopEnv([task], env_lib.EnvConfig(render=False))
+    tb, plans = env.task_batch([0]), expert_lib.plan_batch(env, [0])
+
+    @jax.jit
+    def run(keys, tb, plans):
+        return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=task.max_steps)
+
+    final, _ = run(jax.random.split(jax.random.PRNGKey(0), 1), tb, plans)
+    assert bool(final.success[0]), int(final.step[0])
+    data = jax.tree.map(lambda x: x[0], final.data)
+    assert np.asarray(predicates.atom_values(predicates.goal_arrays(env.scene, task), data))[:2].all()
+    drawer = env.scene.entities["white_cabinet_1_bottom_region"]
+    bowl = np.asarray(data.xpos[env.scene.entities["akita_black_bowl_1"].body])
+    cabinet = np.asarray(data.xpos[env.scene.entities["white_cabinet_1"].body])
+    assert float(data.qpos[drawer.qpos_adr]) < 0.03  # shut ...
+    assert abs(bowl[0] - cabinet[0]) < 0.1 and abs(bowl[1] - cabinet[1]) < 0.12  # ... with the bowl inside the cabinet

@@ -96,7 +96,8 @@ def long_grasp(category: categories.ObjectCategory) -> bool:
     return any(p.kind == "box" and p.collide for p in category.parts) and 2 * max(hx, hy) > MAX_GRASP_SPAN
 
 
-def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float, float, float] | None = None) -> list[Phase]:
+def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float, float, float] | None = None,
+                    settle: bool = False) -> list[Phase]:
     """Pick ``obj`` and release it On / In ``target``: at the target's centre, or with ``slot`` =
     (dx, dy, yaw) at that world offset with the gripper at that yaw (a row, see :func:`row_slots`):
     the jaw across the row, so that opening it never reaches a neighbour, and a box gripped
@@ -108,6 +109,8 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
     if into:
         release = tc.rim_height * 0.3 + oc.base_offset + g + 0.01
         above = tc.rim_height + 2 * oc.base_offset + g + 0.05
+        # a drawer: carried in over the cabinet's top (``clearance`` above the drawer's floor)
+        above = max(above, getattr(tc, "clearance", 0.0) + oc.base_offset + g + 0.03)
     else:
         release = tc.top_height + oc.base_offset + g + 0.012
         above = tc.top_height + 2 * oc.base_offset + g + 0.06
@@ -129,12 +132,17 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
     dx, dy, yaw = slot
     hx, hy = categories.half_extents(oc)
     grip = dict(align_yaw=boxy, long_grasp=boxy, turn=0.5 * math.pi if hx >= hy else 0.0, yaw=yaw)
+    high = max(above + ROW_CLEARANCE, g + 0.14)
+    # settle: the held object's centre brought over the slot before going down (a compartment is only
+    # 1 cm wider than a book each way; the first runs found books off-centre in the jaw landing on a wall)
+    over = [Phase(t.site, (dx, dy, high), CLOSE, speed=0.3, tol=0.003, min_steps=6, yaw=yaw, held=o.site)] if settle else []
     return [
         Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **grip),
         Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **grip),
         Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **grip),
         Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015, yaw=yaw),
-        Phase(t.site, (dx, dy, max(above + ROW_CLEARANCE, g + 0.14)), CLOSE, speed=0.8, tol=0.012, yaw=yaw),
+        Phase(t.site, (dx, dy, high), CLOSE, speed=0.8, tol=0.012, yaw=yaw),
+        *over,
         # The held object's centre, not the TCP, is brought over the slot (it may sit off-centre in the jaw).
         Phase(t.site, (dx, dy, release), CLOSE, speed=0.3, tol=0.004, min_steps=6, yaw=yaw, held=o.site),
         Phase(t.site, (dx, dy, release), OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=yaw),
@@ -167,22 +175,139 @@ def row_slots(task: Task) -> dict[str, tuple[float, float, float]]:
     return out
 
 
-def _drawer(scene, fixture: str, open_: bool) -> list[Phase]:
+def compartment_slot(task: Task, atom) -> tuple[float, float, float] | None:
+    """Where ``atom`` (In a caddy's compartment) releases its object: (0, 0, gripper yaw) at the
+    compartment's centre, the yaw putting a box gripped across its long side (a standing book) with
+    its long side along the compartment: as in a row, the long side lies across the gripper's yaw.
+    Of the two such yaws (a half turn apart, the same footprint) the one nearer the object's grasp
+    at the middle of its start yaws, so that the carry turns it by at most a quarter turn. None for
+    any other atom. Drawers are dropped into at their site like any container."""
+    if atom.predicate != "In":
+        return None
+    t = task.entity(atom.args[1])
+    c = categories.lookup(t.category)
+    if not (getattr(c, "part", False) and c.joint is None and c.container):
+        return None
+    along = 0.0 if c.inner_half[0] >= c.inner_half[1] else 0.5 * math.pi
+    carry = 0.5 * (t.region.yaw[0] + t.region.yaw[1]) + along + 0.5 * math.pi
+    o = task.entity(atom.args[0])
+    hx, hy = categories.half_extents(categories.OBJECTS[o.category])
+    grasp = 0.5 * (o.region.yaw[0] + o.region.yaw[1]) + (0.5 * math.pi if hx >= hy else 0.0)
+    return (0.0, 0.0, carry + math.pi * round((grasp - carry) / math.pi))
+
+
+def _drawer(scene, fixture: str, open_: bool, start: float = 0.0) -> list[Phase]:
+    """Open: hook the gap behind the handle bar and pull. Close: push the bar from the robot's side,
+    further where the drawer starts open beyond 14 cm (``start``, its initial opening)."""
     f = scene.entities[fixture]
     h = f.handle_site
+    push = 0.14 + max(0.0, start - 0.14)
+    cat = categories.FIXTURES[f.category]
+    # A cabinet's drawer (a part) is left 12 cm above its cabinet's top, so that the way to what is
+    # picked next does not sweep the open drawer's front shut.
+    rise = 0.10
+    if cat.part:
+        rise = max(rise, cat.clearance + cat.joint.body_pos[2] - cat.joint.handle[2] + 0.12)
     if open_:
         dx = categories.DRAWER_GAP_CENTER  # fingers go into the gap between bar and panel, then pull the bar
         return [
             Phase(h, (dx, 0.0, 0.10), CLOSE, speed=1.0, tol=0.012),
             Phase(h, (dx, 0.0, 0.0), CLOSE, speed=0.4, tol=0.006),
             Phase(h, (dx - 0.15, 0.0, 0.0), CLOSE, speed=0.35, tol=0.01, max_steps=50),
-            Phase(h, (dx - 0.15, 0.0, 0.10), CLOSE, speed=0.6, tol=0.015),
+            Phase(h, (dx - 0.15, 0.0, rise), CLOSE, speed=0.6, tol=0.015),
         ]
     return [  # push the bar from the robot's side
         Phase(h, (-0.035, 0.0, 0.10), CLOSE, speed=1.0, tol=0.012),
         Phase(h, (-0.035, 0.0, 0.0), CLOSE, speed=0.4, tol=0.006),
-        Phase(h, (0.14, 0.0, 0.0), CLOSE, speed=0.35, tol=0.01, max_steps=50),
-        Phase(h, (0.11, 0.0, 0.10), CLOSE, speed=0.6, tol=0.015),
+        Phase(h, (push, 0.0, 0.0), CLOSE, speed=0.35, tol=0.01, max_steps=50),
+        Phase(h, (push - 0.03, 0.0, 0.10), CLOSE, speed=0.6, tol=0.015),
+    ]
+
+
+def _yaw_of(task: Task, name: str) -> float:
+    r = task.entity(name).region
+    return 0.5 * (r.yaw[0] + r.yaw[1])
+
+
+def _rot(yaw: float, x: float, y: float) -> tuple[float, float]:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return c * x - s * y, s * x + c * y
+
+
+DOOR_PULL = (0.3, 0.6, 0.9, 1.2)  # radians: where the hooked handle is led along its arc
+DOOR_PUSH_RADIUS = 0.15  # hinge -> where the closing push meets the door's outer face
+
+
+def _door(scene, task: Task, fixture: str, open_: bool, start: float) -> list[Phase]:
+    """A hinged door (the microwave's), from its pivot site on the hinge line, every offset turned by
+    the fixture's yaw. Open: the closed fingers go down into the gap behind the handle bar (the
+    drawer's hook, the jaw along the door) and lead it along its arc. Close: the fingers press the
+    door's outer face at ``DOOR_PUSH_RADIUS`` and sweep it shut from ``start``."""
+    j = categories.FIXTURES[task.entity(fixture).category].joint
+    p = scene.entities[fixture].pivot_site
+    yaw = _yaw_of(task, fixture)
+    hx, hy = j.pos[0], j.pos[1]
+
+    def at(theta: float, x: float, y: float, dz: float) -> tuple[float, float, float]:
+        """A point given in the closed door's frame (fixture frame, relative to the hinge) with the door at ``theta``."""
+        wx, wy = _rot(yaw - theta, x, y)  # the door turns about -z
+        return (wx, wy, dz)
+
+    grip_yaw = lambda theta: _fold(yaw + 0.5 * math.pi - theta)  # the jaw along the door
+    if open_:
+        gx, gy = j.handle[0] - hx, j.handle[1] + categories.DRAWER_GAP_CENTER - hy  # the gap behind the bar
+        phases = [
+            Phase(p, at(0.0, gx, gy, 0.10), CLOSE, speed=1.0, tol=0.012, yaw=grip_yaw(0.0)),
+            Phase(p, at(0.0, gx, gy, 0.0), CLOSE, speed=0.4, tol=0.006, yaw=grip_yaw(0.0)),
+        ]
+        phases += [Phase(p, at(t, gx, gy, 0.0), CLOSE, speed=0.3, tol=0.01, max_steps=30, yaw=grip_yaw(t)) for t in DOOR_PULL]
+        return phases + [Phase(p, at(DOOR_PULL[-1], gx, gy - 0.03, 0.10), CLOSE, speed=0.6, tol=0.015, yaw=grip_yaw(DOOR_PULL[-1]))]
+    face = j.moving_parts[0].size[1]  # the door's half thickness: its outer face is this far out of the hinge line
+    # come down beside the door from above its top edge (the hand may come from inside the cavity)
+    over = j.moving_parts[0].pos[2] + j.moving_parts[0].size[2] - j.pos[2] + 0.065
+    r = DOOR_PUSH_RADIUS
+    angles = [start - k * 0.3 for k in range(1, 20) if start - k * 0.3 > 0.0] + [0.0]
+    phases = [
+        Phase(p, at(start, r, -face - 0.05, over), CLOSE, speed=1.0, tol=0.012, yaw=grip_yaw(start)),
+        Phase(p, at(start, r, -face - 0.03, 0.0), CLOSE, speed=0.4, tol=0.008, yaw=grip_yaw(start)),
+    ]
+    phases += [Phase(p, at(t, r, -face + 0.004, 0.0), CLOSE, speed=0.3, tol=0.01, max_steps=30, yaw=grip_yaw(t))
+               for t in angles]
+    return phases + [Phase(p, at(0.0, r, -face - 0.04, 0.10), CLOSE, speed=0.6, tol=0.015, yaw=grip_yaw(0.0))]
+
+
+def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
+    """Pick ``obj`` and put it In a container closed above (``front_entry``: the microwave's cavity):
+    picked from above the container's top (an open door stands beside it), carried to 12 cm in front
+    of the opening, lowered to just above the floor, slid in horizontally to the centre, released,
+    and the hand backs out (only the finger pads collide, so the hand may pass a roof). The jaw lies
+    across the opening; a box too long for the jaw (a standing book) is gripped across its short
+    side with the jaw along the way in, so that its face lies across the opening."""
+    o, t = scene.entities[obj], scene.entities[target]
+    oc, tc = categories.OBJECTS[o.category], categories.FIXTURES[t.category]
+    g, yaw = oc.grasp_height, _yaw_of(task, target)
+    front = -tc.inner_half[1]  # the opening (fixture frame: the open side is -y)
+    z = tc.floor + oc.base_offset + g + (0.015 if long_grasp(oc) else 0.008)
+    out = lambda dz: (*_rot(yaw, 0.0, front - 0.12), dz)
+    inside = (*_rot(yaw, 0.0, 0.0), z)
+    jaw = _fold(yaw + (0.0 if long_grasp(oc) else 0.5 * math.pi))
+    pick = dict(yaw=jaw)
+    if long_grasp(oc):
+        hx, hy = categories.half_extents(oc)
+        pick = dict(align_yaw=True, long_grasp=True, turn=0.5 * math.pi if hx >= hy else 0.0, yaw=jaw)
+    high = max(g + 0.09, tc.top_height + 0.05 - oc.base_offset)  # the first run found the way down brushing the open door shut
+    return [
+        Phase(o.site, (0.0, 0.0, high), OPEN, speed=1.0, tol=0.012, **pick),
+        Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
+        Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
+        Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015, yaw=jaw),
+        Phase(t.site, out(z + 0.12), CLOSE, speed=0.8, tol=0.012, yaw=jaw),
+        Phase(t.site, out(z), CLOSE, speed=0.4, tol=0.008, yaw=jaw),
+        Phase(t.site, inside, CLOSE, speed=0.3, tol=0.008, yaw=jaw),
+        Phase(t.site, inside, OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=jaw),
+        Phase(t.site, out(z), OPEN, speed=0.4, tol=0.012, yaw=jaw),
+        # up above the container's top: the way on (to its door) must pass over the open door
+        Phase(t.site, out(max(z + 0.12, tc.top_height + 0.05)), OPEN, speed=0.6, tol=0.02, yaw=jaw),
     ]
 
 
@@ -224,19 +349,32 @@ def stack_level(task: Task, atom) -> int:
 
 def phases_for(scene, task: Task) -> list[Phase]:
     """The phase list that solves ``task`` (goal atoms are solved in order, except that a fixture
-    receiving a row of objects is worked first: the row would stand in its lever's way; and that a
-    stack is built bottom first, :func:`stack_level`)."""
+    receiving a row of objects is worked first: the row would stand in its lever's way; that a
+    drawer is closed only after what goes In it ("close the drawer" may come first in a goal); and
+    that a stack is built bottom first, :func:`stack_level`)."""
     slots = row_slots(task)
     row_targets = {a.args[1] for a in task.goal if a.predicate in ("On", "In") and a.args[0] in slots}
+    filled = {a.args[1] for a in task.goal if a.predicate == "In"}  # a drawer is closed after things go In it
     goal = sorted(task.goal, key=lambda a: (not (a.predicate not in ("On", "In") and a.args[0] in row_targets),
+                                            a.predicate == "Close" and a.args[0] in filled,
                                             stack_level(task, a)))
     phases: list[Phase] = []
     for atom in goal:
         pred, args = atom.predicate, atom.args
-        if pred in ("On", "In"):
-            phases += _pick_and_place(scene, args[0], args[1], into=pred == "In", slot=slots.get(args[0]))
+        if pred == "In" and getattr(categories.lookup(task.entity(args[1]).category), "front_entry", False):
+            phases += _into_cavity(scene, task, args[0], args[1])
+        elif pred in ("On", "In"):
+            compartment = compartment_slot(task, atom)
+            slot = slots.get(args[0]) or compartment
+            phases += _pick_and_place(scene, args[0], args[1], into=pred == "In", slot=slot, settle=compartment is not None)
         elif pred in ("Open", "Close"):
-            phases += _drawer(scene, args[0], open_=pred == "Open")
+            e = task.entity(args[0])
+            joint = categories.FIXTURES[e.category].joint
+            start = joint.default if e.joint_init is None else e.joint_init
+            if joint.role == "door":
+                phases += _door(scene, task, args[0], open_=pred == "Open", start=start)
+            else:
+                phases += _drawer(scene, args[0], open_=pred == "Open", start=start)
         else:
             e = task.entity(args[0])
             joint = categories.FIXTURES[e.category].joint
