@@ -32,7 +32,7 @@ CHILD = textwrap.dedent('''
             return fn(*args, **kwargs)
         return slow
 
-    def fake_generate(gcfg):
+    def fake_generate(gcfg, todo=None):
         os.makedirs(gcfg.out, exist_ok=True)
         for name in names:
             hdf5.write_episodes(generate.task_path(gcfg.out, name), [hdf5.synthetic_episode(12, (8, 8))],
