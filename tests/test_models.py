@@ -146,8 +146,9 @@ def test_sva_losses_split_by_mode_add_up():
 
 def test_sva_mode_weights_set_how_often_each_mode_is_drawn():
     model = sva_setup("channel").model
+    assert model.cfg.mode_weights == (1.0, 1.0, 4.0, 1.0, 1.0)  # the default: policy mode half of the windows
     modes = np.asarray(model.sample_modes(jax.random.PRNGKey(0), 20_000))
-    assert np.abs(np.bincount(modes, minlength=5) / modes.size - 0.2).max() < 0.015
+    assert np.abs(np.bincount(modes, minlength=5) / modes.size - [0.125, 0.125, 0.5, 0.125, 0.125]).max() < 0.015
     assert np.array_equal(modes, np.asarray(model.sample_modes(jax.random.PRNGKey(0), 20_000)))
     only = sva_lib.SVA(dataclasses.replace(model.cfg, mode_weights=(0, 0, 3, 1, 0)))
     drawn = np.bincount(np.asarray(only.sample_modes(jax.random.PRNGKey(1), 20_000)), minlength=5) / 20_000

@@ -113,7 +113,9 @@ class SVAConfig:
     mask_ratio_loc: float = 1.0
     mask_ratio_scale: float = 0.25
     action_loss_weight: float = 1.0  # loss = video + weight * action (UVA: 1:1)
-    mode_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0)  # finetune: P(mode) of each window, in MODES order
+    # finetune: P(mode) of each window, in MODES order. Policy (the mode the evaluator acts in) drawn 4x as often
+    # as each other mode: 12 % lower held-out action MSE than uniform, paired over 56 windows (BUILD_NOTES.md).
+    mode_weights: tuple[float, ...] = (1.0, 1.0, 4.0, 1.0, 1.0)
     num_video_iters: int = 8  # MaskGIT iterations of predict_video_and_actions (<= n*n)
     video_temperature: float = 0.95  # scales the per-step noise of video sampling
     action_temperature: float = 1.0
