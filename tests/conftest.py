@@ -7,6 +7,16 @@ from sva_jax import runtime  # imports no JAX
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ["XLA_FLAGS"] = runtime.cpu_xla_flags(os.environ.get("XLA_FLAGS", ""))
 os.environ.setdefault("MUJOCO_GL", "egl")
+# One persistent compilation cache for the session: tests that build the same programs again (a resumed
+# training run, a second evaluation) load them instead of compiling. A fresh folder, so nothing carries over.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    import atexit
+    import shutil
+    import tempfile
+
+    _cache = tempfile.mkdtemp(prefix="sva_jax_test_cache_")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
 
 import pytest  # noqa: E402
