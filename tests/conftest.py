@@ -19,7 +19,7 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
 
-import pytest  # noqa: E402
+import pytest
 
 GENERATED_HW = (16, 16)
 GENERATED_MAX_STEPS = 120
@@ -34,6 +34,25 @@ def tiny_physics_env():
     return env_lib.TabletopEnv(get_suite("tiny"), env_lib.EnvConfig(render=False))
 
 
+def truncated_dataset(path: str) -> bytes:
+    """A LIBERO-schema file cut to half its length (as a crash or a failed copy leaves it); returns its bytes."""
+    from sva_jax.data import hdf5
+
+    hdf5.write_episodes(path, [hdf5.synthetic_episode(12, (8, 8))], hdf5.DatasetAttrs("a task", "a_task"))
+    with open(path, "rb") as f:
+        data = f.read()[: os.path.getsize(path) // 2]
+    with open(path, "wb") as f:
+        f.write(data)
+    return data
+
+
+def write_manifest(folder: str, files: dict) -> None:
+    """The generator's manifest in ``folder`` saying ``files`` ({name: "writing" | "done"})."""
+    from sva_jax.data import generate
+
+    generate._write_manifest(folder, files)
+
+
 @pytest.fixture(scope="session")
 def generated_tiny(tmp_path_factory):
     """The tiny suite generated once (3 demos per task: 2 train, 1 valid; 16x16; 120 steps), shared by the
@@ -45,20 +64,14 @@ def generated_tiny(tmp_path_factory):
     """
     import contextlib
     import io
-    import json
 
-    from sva_jax.data import generate, hdf5
+    from sva_jax.data import generate
     from sva_jax.suite import get_suite
 
     out = str(tmp_path_factory.mktemp("generated_tiny"))
     first = generate.task_path(out, get_suite("tiny")[0].name)
-    hdf5.write_episodes(first, [hdf5.synthetic_episode(12, (8, 8))], hdf5.DatasetAttrs("a task", "a_task"))
-    with open(first, "rb") as f:
-        data = f.read()
-    with open(first, "wb") as f:
-        f.write(data[: len(data) // 2])
-    with open(os.path.join(out, generate.MANIFEST), "w") as f:
-        json.dump({"format": generate.MANIFEST_FORMAT, "files": {os.path.basename(first): "writing"}}, f)
+    truncated_dataset(first)
+    write_manifest(out, {os.path.basename(first): "writing"})
     cfg = generate.GenerateConfig(suite="tiny", demos=3, valid=1, out=out, image_size=GENERATED_HW[0], batch=3,
                                   max_steps=GENERATED_MAX_STEPS)
     err = io.StringIO()

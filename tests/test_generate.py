@@ -1,12 +1,10 @@
 """Expert demonstrations -> LIBERO-schema files, read back by the reader; data it did not write is kept."""
 
-import contextlib
-import io
-import json
 import os
 
 import numpy as np
 import pytest
+from conftest import truncated_dataset, write_manifest
 
 from sva_jax.data import generate, hdf5
 from sva_jax.sim import camera as camera_lib
@@ -60,26 +58,11 @@ def test_bad_arguments_are_refused(tmp_path):
         generate.generate(generate.GenerateConfig(demos=3, valid=1, out=str(tmp_path), tasks=("fly",)))
 
 
-def _truncated_file(path: str) -> bytes:
-    """A LIBERO-schema file cut to half its length (as a crash or a failed copy leaves it); returns its bytes."""
-    hdf5.write_episodes(path, [hdf5.synthetic_episode(12, (8, 8))], hdf5.DatasetAttrs("a task", "a_task"))
-    with open(path, "rb") as f:
-        data = f.read()[: os.path.getsize(path) // 2]
-    with open(path, "wb") as f:
-        f.write(data)
-    return data
-
-
-def _manifest(folder: str, files: dict) -> None:
-    with open(os.path.join(folder, generate.MANIFEST), "w") as f:
-        json.dump({"format": generate.MANIFEST_FORMAT, "files": files}, f)
-
-
 def test_unreadable_file_it_did_not_write_is_named_and_kept(tmp_path, capsys):
     out = str(tmp_path / "mine")
     os.makedirs(out)
     path = generate.task_path(out, TASKS[0])
-    before = _truncated_file(path)
+    before = truncated_dataset(path)
     argv = ["--suite", "tiny", "--out", out, "--demos", "3", "--valid", "1", "--tasks", TASKS[0]]
     with pytest.raises(SystemExit) as exit_info:
         generate.main(argv)
@@ -95,12 +78,12 @@ def test_unreadable_file_it_did_not_write_is_named_and_kept(tmp_path, capsys):
 def test_unreadable_file_in_a_generated_folder_is_refused_unless_unfinished(tmp_path, entry, reason):
     out = str(tmp_path)
     path = generate.task_path(out, TASKS[0])
-    _truncated_file(path)
-    _manifest(out, {} if entry is None else {os.path.basename(path): entry})
+    truncated_dataset(path)
+    write_manifest(out, {} if entry is None else {os.path.basename(path): entry})
     with pytest.raises(generate.DataFolderError, match=reason) as err:
         generate.pending(out, TASKS)
     assert str(err.value).startswith(f"{path}: ")
-    _manifest(out, {os.path.basename(path): "writing"})
+    write_manifest(out, {os.path.basename(path): "writing"})
     todo = generate.pending(out, TASKS)
     assert set(todo) == set(TASKS) and todo[TASKS[1]] is None and todo[TASKS[0]].startswith(f"{path}: ")
 
@@ -118,7 +101,7 @@ def test_trainer_refuses_an_unreadable_file_before_making_its_run_folder(tmp_pat
     data = tmp_path / "data"
     data.mkdir()
     path = generate.task_path(str(data), TASKS[0])
-    before = _truncated_file(path)
+    before = truncated_dataset(path)
     run_dir = tmp_path / "run"
     assert train_main(["--preset", "tiny", "--data.data-dir", str(data), "--run-dir", str(run_dir)]) == 2
     err = capsys.readouterr().err
