@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from typing import Sequence
 
 import numpy as np
@@ -64,12 +63,9 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     results = []
     for run in cfg.runs:
-        try:
+        with cli.exits_on(ckpt_lib.RunFolderError, ValueError, KeyError, prefix=f"{run}: "):
             bundle = policy_lib.load_bundle(run)
             tasks = episodes_lib.select_tasks(get_suite(bundle.suite), cfg.tasks)
-        except (ckpt_lib.RunFolderError, ValueError, KeyError) as err:
-            print(f"error: {run}: {err}", file=sys.stderr)
-            raise SystemExit(2) from None
         r = open_loop_metrics(bundle, episodes_lib.held_out_datasets(bundle.data_dir, tasks), cfg.windows,
                               cfg.window_batch, cfg.seed, fvd_resamples=cfg.fvd_resamples)
         s = r.summary

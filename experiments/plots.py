@@ -22,7 +22,6 @@ import dataclasses
 import io
 import math
 import os
-import sys
 import textwrap
 import warnings
 from typing import Sequence
@@ -236,11 +235,8 @@ class PlotsConfig:
 
 def main(argv: Sequence[str] | None = None) -> None:
     cfg = cli.parse(PlotsConfig, argv, prog="python -m experiments.plots")
-    try:
+    with cli.exits_on(ResultsError):
         doc = load_table(cfg.results)
-    except ResultsError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
     if cfg.out is not None:
         os.makedirs(cfg.out, exist_ok=True)
     written = write_plots(doc, os.path.dirname(os.path.abspath(cfg.results)), cfg.out)

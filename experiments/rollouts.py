@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import sys
 from typing import Sequence
 
 import tyro
@@ -31,11 +30,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     cfg = cli.parse(RolloutsConfig, argv, prog="python -m experiments.rollouts")
     for path in cfg.videos:
         if not os.path.isfile(path):
-            print(f"error: {path}: no such video file (videos)", file=sys.stderr)
-            raise SystemExit(2)
+            cli.fail(f"{path}: no such video file (videos)")
     if cfg.frames < 1:
-        print(f"error: --frames: must be >= 1, got {cfg.frames}", file=sys.stderr)
-        raise SystemExit(2)
+        cli.fail(f"--frames: must be >= 1, got {cfg.frames}")
     entries = [(plots.video_label(p), p) for p in cfg.videos]
     print(plots.save_png(plots.rollout_figure(entries, cfg.frames), cfg.out))
 

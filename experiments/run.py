@@ -4,26 +4,19 @@ Trains every variant (resumable), evaluates each on the unseen tasks' held-out
 traces, and writes ``{experiment}.md`` / ``.json`` / ``.mcap`` next to the runs.
 """
 
-import sys
-
-import tyro
-
 from experiments import actionless, steerability, trace_encoding
 from experiments.runner import ExperimentConfig, prepare, run
-from sva_jax import runtime
+from sva_jax import cli, runtime
 
 EXPERIMENTS = {e.name: e for e in (steerability.EXPERIMENT, actionless.EXPERIMENT, trace_encoding.EXPERIMENT)}
 
 
 def main(argv=None) -> None:
     runtime.configure()
-    cfg = tyro.cli(ExperimentConfig, args=argv, prog="python -m experiments.run")
+    cfg = cli.parse(ExperimentConfig, argv, prog="python -m experiments.run")
     experiment = EXPERIMENTS[cfg.experiment]
-    try:
+    with cli.exits_on(ValueError):
         prepare(cfg, experiment)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
     run(cfg, experiment)
 
 

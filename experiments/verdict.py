@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import sys
 from typing import Literal, Mapping, Sequence
 
 import tyro
@@ -231,11 +230,8 @@ class VerdictConfig:
 
 def main(argv: Sequence[str] | None = None) -> None:
     cfg = cli.parse(VerdictConfig, argv, prog="python -m experiments.verdict")
-    try:
+    with cli.exits_on(ResultsError):
         results = load_results(cfg.results_dir)
-    except ResultsError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
     print(format_verdicts(verdicts(results)), end="")
 
 

@@ -6,7 +6,7 @@ import contextlib
 import io
 import re
 import sys
-from typing import Any, Sequence
+from typing import Any, Iterator, NoReturn, Sequence
 
 
 def tyro_error(text: str) -> str:
@@ -42,8 +42,26 @@ def parse(cls: Any, args: Sequence[str] | None, **kwargs) -> Any:
         if exit_.code in (0, None):  # --help
             sys.stdout.write(err.getvalue())
             raise
-        print(f"error: {tyro_error(err.getvalue())}", file=sys.stderr)
-        raise SystemExit(2) from None
+        fail(tyro_error(err.getvalue()))
     except ValueError as e:  # a __post_init__ that tyro did not catch
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+        fail(message(e))
+
+
+def message(err: BaseException) -> str:
+    """An exception's text for an ``error:`` line (a KeyError's own text, not its repr with quotes)."""
+    return str(err.args[0]) if isinstance(err, KeyError) and err.args else str(err)
+
+
+def fail(text: str, code: int = 2) -> NoReturn:
+    """The one way a command refuses its input: ``error: <text>`` on stderr, then exit ``code``."""
+    print(f"error: {text}", file=sys.stderr)
+    raise SystemExit(code) from None
+
+
+@contextlib.contextmanager
+def exits_on(*errors: type[BaseException], code: int = 2, prefix: str = "") -> Iterator[None]:
+    """Inside the block, any of ``errors`` becomes one ``error:`` line (``prefix`` + its text) and exit ``code``."""
+    try:
+        yield
+    except errors as err:
+        fail(prefix + message(err), code)

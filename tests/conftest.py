@@ -34,6 +34,14 @@ def tiny_physics_env():
     return env_lib.TabletopEnv(get_suite("tiny"), env_lib.EnvConfig(render=False))
 
 
+def exit_code(main, argv) -> int:
+    """A command's exit status: what ``main(argv)`` returns, or the code of the SystemExit it raises."""
+    try:
+        return main(argv) or 0
+    except SystemExit as exit_:
+        return exit_.code
+
+
 def truncated_dataset(path: str) -> bytes:
     """A LIBERO-schema file cut to half its length (as a crash or a failed copy leaves it); returns its bytes."""
     from sva_jax.data import hdf5

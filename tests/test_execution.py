@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from sva_jax import runtime
-from sva_jax.data import generate, hdf5, loader, windows
+from sva_jax.data import hdf5, loader, windows
 from sva_jax.eval import EvalConfig, cli, harness
 from sva_jax.eval import episodes as episodes_lib
 from sva_jax.eval.policy import EvalPolicy

@@ -4,7 +4,7 @@ import os
 
 import numpy as np
 import pytest
-from conftest import truncated_dataset, write_manifest
+from conftest import exit_code, truncated_dataset, write_manifest
 
 from sva_jax.data import generate, hdf5
 from sva_jax.sim import camera as camera_lib
@@ -103,7 +103,7 @@ def test_trainer_refuses_an_unreadable_file_before_making_its_run_folder(tmp_pat
     path = generate.task_path(str(data), TASKS[0])
     before = truncated_dataset(path)
     run_dir = tmp_path / "run"
-    assert train_main(["--preset", "tiny", "--data.data-dir", str(data), "--run-dir", str(run_dir)]) == 2
+    assert exit_code(train_main, ["--preset", "tiny", "--data.data-dir", str(data), "--run-dir", str(run_dir)]) == 2
     err = capsys.readouterr().err
     assert f"error: {path}: " in err and "it is not overwritten" in err
     with open(path, "rb") as f:

@@ -4,7 +4,6 @@ import os
 import subprocess
 import sys
 
-import pytest
 
 from sva_jax.suite import __main__ as suite_main
 from sva_jax.suite import libero

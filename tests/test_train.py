@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import exit_code
 
 from sva_jax import config as config_lib
 from sva_jax.data import hdf5
@@ -157,7 +158,7 @@ def test_run_folder_rules(full_run):
 
 def test_cli_refuses_occupied_folder_with_exit_2(full_run, capsys):
     cfg, _ = full_run
-    code = train_main(["--preset", "tiny", "--run-dir", cfg.run_dir, "--data.data-dir", cfg.data.data_dir])
+    code = exit_code(train_main, ["--preset", "tiny", "--run-dir", cfg.run_dir, "--data.data-dir", cfg.data.data_dir])
     assert code == 2
     assert "already holds a run" in capsys.readouterr().err
 
@@ -168,7 +169,7 @@ def test_refused_input_leaves_no_run_folder(data_dir, tmp_path, capsys):
     bad.write_bytes(b"not hdf5")
     run_dir = tmp_path / "run"
     argv = ["--preset", "tiny", "--run-dir", str(run_dir), "--data.data-dir", data_dir, "--data.extra-video", str(bad)]
-    assert train_main(argv) == 2
+    assert exit_code(train_main, argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and str(bad) in err[0], err
     assert not run_dir.exists()
@@ -361,8 +362,8 @@ def test_a_registered_family_trains_through_the_cli_and_loads(data_dir, tmp_path
     cfg = parse(["--preset", "tiny", "--model", "mean_action"])
     assert cfg.stages == ("finetune",) and cfg.resolved_run_dir() == "runs/tiny-mean_action"
     run_dir = str(tmp_path / "mean")
-    code = train_main(["--preset", "tiny", "--model", "mean_action", "--run-dir", run_dir,
-                       "--data.data-dir", data_dir, "--finetune.steps", "1", "--finetune.warmup-steps", "0"])
+    code = exit_code(train_main, ["--preset", "tiny", "--model", "mean_action", "--run-dir", run_dir,
+                                  "--data.data-dir", data_dir, "--finetune.steps", "1", "--finetune.warmup-steps", "0"])
     assert code == 0, capsys.readouterr().err
     summary = json.loads(capsys.readouterr().out)
     assert list(summary["stages"]) == ["finetune"] and np.isfinite(summary["stages"]["finetune"]["valid_action_mse"])

@@ -292,21 +292,14 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
 def main(argv: Sequence[str] | None = None) -> None:
     runtime.configure()
     cfg = cli.parse(GenerateConfig, argv, prog="python -m sva_jax.data.generate")  # a bad flag: one error line, exit 2
-    try:
+    with cli.exits_on(ValueError, KeyError):  # GenerateConfig.check, unknown suite
         cfg.check()
         tasks = get_suite(cfg.suite)
-    except (ValueError, KeyError) as err:  # GenerateConfig.check, unknown suite
-        print(f"error: {err.args[0] if isinstance(err, KeyError) else err}", file=sys.stderr)
-        raise SystemExit(2) from None
     unknown = sorted(set(cfg.tasks) - {t.name for t in tasks})
     if unknown:
-        print(f"error: --tasks: {unknown} not in suite {cfg.suite!r}; known: {[t.name for t in tasks]}", file=sys.stderr)
-        raise SystemExit(2)
-    try:
+        cli.fail(f"--tasks: {unknown} not in suite {cfg.suite!r}; known: {[t.name for t in tasks]}")
+    with cli.exits_on(DataFolderError):
         report = generate(cfg)
-    except DataFolderError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
     for name, r in report["tasks"].items():
         print(f"{name:45s} {json.dumps(r)}")
     print(f"{report['demos']} demos, {report['frames']} frames in {report['seconds']:.1f} s")

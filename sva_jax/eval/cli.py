@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import sys
 import time
 from typing import Sequence
 
@@ -181,11 +180,8 @@ def run(cfg: EvalConfig, policy=None) -> tuple[EvalResults, str]:
 def main(argv: Sequence[str] | None = None) -> None:
     runtime.configure()
     cfg = cli.parse(EvalConfig, argv, prog="python -m sva_jax.eval")
-    try:
+    with cli.exits_on(EvalInputError):
         results, out = run(cfg)
-    except EvalInputError as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
     print(outputs.format_table(results.metrics))
     print(outputs.format_timing(results.timing))
     print(f"\noutputs: {out}")

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 from typing import Any, Sequence
 
 import jax
@@ -176,11 +175,8 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     runtime.configure()
     cfg = cli.parse(SnapshotConfig, argv, prog="python -m sva_jax.sim.hand")
-    try:
+    with cli.exits_on(ValueError, KeyError):  # unknown task, unknown suite
         rgb = snapshot(cfg)
-    except (ValueError, KeyError) as err:  # unknown task, unknown suite
-        print(f"error: {err.args[0] if isinstance(err, KeyError) else err}", file=sys.stderr)
-        raise SystemExit(2) from None
     ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     if not ok:
         raise RuntimeError("cv2.imencode(.png) failed")

@@ -7,7 +7,6 @@ Bad flags or an unusable run print one ``error:`` line and exit with code 2.
 
 from __future__ import annotations
 
-import sys
 from typing import Sequence
 
 
@@ -20,7 +19,7 @@ def parse_args(argv: Sequence[str] | None = None):
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    from sva_jax import runtime
+    from sva_jax import cli, runtime
 
     runtime.configure()
     cfg = parse_args(argv)
@@ -29,12 +28,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     from sva_jax.steer.server import make_server
     from sva_jax.steer.service import SteerService
 
-    try:
+    with cli.exits_on(EvalInputError, OSError):
         service = SteerService(cfg)
         server = make_server(service, verbose=True)
-    except (EvalInputError, OSError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
     service.start()
     host, port = server.server_address[:2]
     print(f"steering {service.policy.name} on suite {service.suite!r}: http://{host}:{port}/  (Ctrl-C stops)",

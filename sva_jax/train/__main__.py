@@ -37,14 +37,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     runtime.configure()
     cfg = parse(sys.argv[1:] if argv is None else argv)
-    try:
+    with cli.exits_on(trainer.NonFiniteLoss, code=3), \
+            cli.exits_on(checkpoint.RunFolderError, FileNotFoundError, ValueError):
         results = trainer.train(cfg)
-    except (checkpoint.RunFolderError, FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except trainer.NonFiniteLoss as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 3
     summary = {stage: r.get("metrics", {}) if isinstance(r, dict) else r for stage, r in results.items()}
     print(json.dumps({"run_dir": cfg.resolved_run_dir(), "stages": summary}, indent=2))
     return 0

@@ -1,0 +1,31 @@
+"""The one way every command refuses its input: one ``error:`` line on stderr and an exit code."""
+
+import pytest
+
+from experiments import run as run_cli
+from sva_jax import cli
+
+
+def test_exits_on_turns_the_named_errors_into_one_line(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        with cli.exits_on(KeyError, prefix="runs/x: "):
+            raise KeyError("unknown suite 'nope'")
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err == "error: runs/x: unknown suite 'nope'\n"  # a KeyError's text, not its repr
+    with pytest.raises(SystemExit) as exit_:
+        with cli.exits_on(RuntimeError, code=3):
+            raise RuntimeError("loss is nan")
+    assert exit_.value.code == 3 and capsys.readouterr().err == "error: loss is nan\n"
+
+
+def test_exits_on_lets_other_errors_through():
+    with pytest.raises(ZeroDivisionError):
+        with cli.exits_on(ValueError):
+            1 / 0
+
+
+def test_experiment_runner_refuses_a_bad_flag_in_one_line(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        run_cli.main(["--experiment", "nope"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_.value.code == 2 and len(err) == 1 and err[0].startswith("error: ") and "nope" in err[0], err
