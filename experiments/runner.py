@@ -261,6 +261,7 @@ class Plan:
     root: str
     header: dict
     unavailable: dict  # trace set -> why it cannot be evaluated here (e.g. no built-in human traces)
+    earlier: dict  # variant -> its row in the table an earlier invocation left in ``root`` (another GPU session)
 
 
 def prepare(cfg: ExperimentConfig, experiment: Experiment) -> Plan:
@@ -292,7 +293,26 @@ def prepare(cfg: ExperimentConfig, experiment: Experiment) -> Plan:
         if reason:
             unavailable[traces] = reason
         header[f"--traces {traces}"] = reason or _TRACE_SET_NOTES.get(traces, traces)
-    return Plan(base, unseen, os.path.join(cfg.out, f"{cfg.preset}-{suite}"), header, unavailable)
+    root = os.path.join(cfg.out, f"{cfg.preset}-{suite}")
+    return Plan(base, unseen, root, header, unavailable, earlier_rows(root, experiment, header))
+
+
+def earlier_rows(root: str, experiment: Experiment, header: dict) -> dict[str, dict]:
+    """The rows of ``root/{experiment}.json`` by variant, so that variants run in different sessions (no run
+    folder survives between them; the table is copied back) end in one table. A table written under another
+    setup (preset, suite, unseen tasks, traces, seeds) is refused, naming the field that differs."""
+    from experiments.tables import load_table
+
+    path = os.path.join(root, f"{experiment.name}.json")
+    if not os.path.exists(path):
+        return {}
+    doc = load_table(path)
+    stored = json.loads(json.dumps(doc.get("header", {})))
+    for field, value in json.loads(json.dumps(header)).items():
+        if stored.get(field) != value:
+            raise ValueError(f"{path}: header.{field}: {stored.get(field)!r} there, {value!r} here; the table "
+                             f"is another setup's: move it away or rerun with its flags")
+    return {r["variant"]: r for r in doc["rows"] if "skipped" not in r}
 
 
 _TRACE_SET_NOTES = {"human": "the suite's built-in hand-drawn sketches of the unseen tasks, one rollout each"}
@@ -308,6 +328,12 @@ def _unavailable(traces: str, suite: str, unseen: tuple[str, ...]) -> str | None
         return str(err)
     drawn = {record.task for record in trace_files.read_trace_file(path).traces}
     return None if drawn & set(unseen) else f"{path}: no human traces of the unseen tasks {list(unseen)}"
+
+
+def _kept(experiment: Experiment, row_: dict) -> dict:
+    print(f"[{experiment.name}] {row_['variant']}: kept from {experiment.name}.json "
+          f"(evaluated on {row_.get('device') or 'an unnamed device'})", flush=True)
+    return row_
 
 
 def run(cfg: ExperimentConfig, experiment: Experiment, train_fn: Callable | None = None,
@@ -326,14 +352,22 @@ def run(cfg: ExperimentConfig, experiment: Experiment, train_fn: Callable | None
     os.makedirs(root, exist_ok=True)
     rows: list[dict] = []
     for variant in experiment.variants:
-        if cfg.variants and variant.name not in cfg.variants:
-            continue
+        selected = not cfg.variants or variant.name in cfg.variants
+        earlier = plan.earlier.get(variant.name)
         if variant.needs_extra_video and not cfg.extra_video:
-            rows.append({"variant": variant.name, "skipped": "needs --extra-video FILE.hdf5 (e.g. human-hand videos)"})
+            if earlier is not None or selected:
+                rows.append(_kept(experiment, earlier) if earlier is not None else
+                            {"variant": variant.name, "skipped": "needs --extra-video FILE.hdf5 (e.g. human-hand videos)"})
             continue
         tcfg = variant.configure(plan.base, plan.unseen, tuple(cfg.extra_video))
         key = variant_key(tcfg)
         run_dir = os.path.join(root, key)
+        if earlier is not None and earlier.get("run") != key:
+            earlier = None  # the row is of another configuration of this variant: it runs again
+        if not selected or (earlier is not None and not os.path.isdir(run_dir)):
+            if earlier is not None:  # not run here: its row from the earlier session stays in the table
+                rows.append(_kept(experiment, earlier))
+            continue
         tcfg = dataclasses.replace(tcfg, run_dir=run_dir,
                                    resume=os.path.exists(os.path.join(run_dir, "config.json")))
         print(f"[{experiment.name}] {variant.name}: {run_dir}", flush=True)

@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -219,3 +220,25 @@ def test_bad_requests_exit_2_before_any_work(cfg, tmp_path, capsys):
             run_cli.main(["--preset", "tiny", "--out", cfg.out, *argv])
         assert exit_info.value.code == 2 and field in capsys.readouterr().err
     assert not os.path.exists(cfg.out)
+
+
+def test_variants_run_in_separate_sessions_end_in_one_table(cfg, plot_calls):
+    """Session 1 runs sva, session 2 (a fresh machine: no run folder, the table copied back) runs dp_tr: the
+    table holds both, sva's row as session 1 measured it; a table of another setup is refused."""
+    steer = run_cli.EXPERIMENTS["steerability"]
+    first = run(dataclasses.replace(cfg, variants=("sva",)), steer, StandIns().train, StandIns().eval)
+    root = os.path.join(cfg.out, "tiny-tiny")
+    for name in os.listdir(root):  # only the table travels between sessions
+        if os.path.isdir(os.path.join(root, name)):
+            shutil.rmtree(os.path.join(root, name))
+    second = StandIns()
+    rows = run(dataclasses.replace(cfg, variants=("dp_tr",)), steer, second.train, second.eval)
+    assert [c.model for c, _ in second.trained] == ["dp_tr"]  # sva is not trained again
+    assert [r["variant"] for r in rows] == ["sva", "dp_tr"] and rows[0] == first[0]
+    with open(os.path.join(root, "steerability.json")) as f:
+        assert [r["variant"] for r in json.load(f)["rows"]] == ["sva", "dp_tr"]
+    again = StandIns()  # every variant selected: sva has no run folder here, so its stored row stands
+    assert [r["variant"] for r in run(cfg, steer, again.train, again.eval)] == ["sva", "uva", "dp", "dp_tr"]
+    assert [c.model for c, _ in again.trained] == ["uva", "dp"]
+    with pytest.raises(ValueError, match=r"steerability.json: header.seeds per trace: 3 there, 1 here"):
+        run(dataclasses.replace(cfg, eval_seeds=1), steer, StandIns().train, StandIns().eval)
