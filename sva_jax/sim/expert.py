@@ -119,11 +119,15 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
         pick = dict(align_yaw=boxy)
         if long_grasp(oc):
             pick = dict(align_yaw=True, long_grasp=True, turn=0.5 * math.pi if hx >= hy else 0.0)
-        return [
+        lift = [
             Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
             Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
             Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
             Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015),
+        ]
+        if getattr(tc, "carry_over", 0.0) and not into:
+            return lift + _carry_over(scene, o, t, oc, tc, release)
+        return lift + [
             Phase(t.site, (0.0, 0.0, max(above, g + 0.14)), CLOSE, speed=0.8, tol=0.012),
             Phase(t.site, (0.0, 0.0, release), CLOSE, speed=0.4, tol=0.008),
             Phase(t.site, (0.0, 0.0, release), OPEN, speed=0.2, tol=1.0, min_steps=6),
@@ -147,6 +151,26 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
         Phase(t.site, (dx, dy, release), CLOSE, speed=0.3, tol=0.004, min_steps=6, yaw=yaw, held=o.site),
         Phase(t.site, (dx, dy, release), OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=yaw),
         Phase(t.site, (dx, dy, release + 0.12), OPEN, speed=0.6, tol=0.02, yaw=yaw),
+    ]
+
+
+def _carry_over(scene, o, t, oc: categories.ObjectCategory, tc: categories.FixtureCategory,
+                release: float) -> list[Phase]:
+    """After the lift, On a fixture with ``carry_over`` (the shelf's top, the rack's socket): straight up
+    until the object's bottom is ``carry_over`` above the fixture's origin (from the TCP, which the lift
+    left ``base_offset + g + 0.14`` above the table), across at that height (slowly: a fast carry swung
+    the 22 cm wine bottle 16 degrees in the jaw, and it came down on the socket's wall), its centre held
+    over the support's until it hangs still, down, and a short rise after the release (the top of the
+    shelf is near the arm's reach)."""
+    high = tc.carry_over + oc.base_offset + oc.grasp_height
+    lifted = oc.base_offset + oc.grasp_height + 0.14
+    return [
+        Phase(scene.ee_site, (0.0, 0.0, max(0.0, high - lifted)), CLOSE, speed=0.6, tol=0.015),
+        Phase(t.site, (0.0, 0.0, high), CLOSE, speed=0.4, tol=0.012),
+        Phase(t.site, (0.0, 0.0, high), CLOSE, speed=0.2, tol=0.004, min_steps=8, held=o.site),
+        Phase(t.site, (0.0, 0.0, release), CLOSE, speed=0.3, tol=0.006, min_steps=6, held=o.site),
+        Phase(t.site, (0.0, 0.0, release), OPEN, speed=0.2, tol=1.0, min_steps=6),
+        Phase(t.site, (0.0, 0.0, release + 0.06), OPEN, speed=0.6, tol=0.02),
     ]
 
 
@@ -277,12 +301,13 @@ def _door(scene, task: Task, fixture: str, open_: bool, start: float) -> list[Ph
 
 
 def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
-    """Pick ``obj`` and put it In a container closed above (``front_entry``: the microwave's cavity):
-    picked from above the container's top (an open door stands beside it), carried to 12 cm in front
-    of the opening, lowered to just above the floor, slid in horizontally to the centre, released,
-    and the hand backs out (only the finger pads collide, so the hand may pass a roof). The jaw lies
-    across the opening; a box too long for the jaw (a standing book) is gripped across its short
-    side with the jaw along the way in, so that its face lies across the opening."""
+    """Pick ``obj`` and put it In a container closed above (``front_entry``: the microwave's cavity, a
+    shelf's layer): picked from above the container's top (an open door stands beside it), carried to
+    12 cm in front of the opening, lowered to just above the floor, slid in horizontally to the centre,
+    released, and the hand backs out (only the finger pads collide, so the hand may pass a roof or a
+    board). The jaw lies across the opening, so the opened pads slide out past what they held; a box
+    too long for the jaw (a standing book) is gripped across its short side, so it goes in edge first,
+    its face along the way in (with the jaw along the way in, the far pad would drag it back out)."""
     o, t = scene.entities[obj], scene.entities[target]
     oc, tc = categories.OBJECTS[o.category], categories.FIXTURES[t.category]
     g, yaw = oc.grasp_height, _yaw_of(task, target)
@@ -290,7 +315,7 @@ def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
     z = tc.floor + oc.base_offset + g + (0.015 if long_grasp(oc) else 0.008)
     out = lambda dz: (*_rot(yaw, 0.0, front - 0.12), dz)
     inside = (*_rot(yaw, 0.0, 0.0), z)
-    jaw = _fold(yaw + (0.0 if long_grasp(oc) else 0.5 * math.pi))
+    jaw = _fold(yaw + 0.5 * math.pi)
     pick = dict(yaw=jaw)
     if long_grasp(oc):
         hx, hy = categories.half_extents(oc)

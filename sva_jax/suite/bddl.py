@@ -7,14 +7,14 @@ error, both naming the file and the field:
 * :class:`BDDLError`: the file is malformed (a missing section, a bad
   ``:ranges``, an unknown predicate, an undeclared name);
 * :class:`UnsupportedTask`: the file is well formed but asks for something our
-  simulator cannot express (a category with no proxy, a shelf
-  compartment). No goal atom is ever dropped.
+  simulator cannot express (a category with no proxy, a region of a fixture
+  that is not modelled). No goal atom is ever dropped.
 
 A goal On a region of the table ("to the right of the plate") targets an
 area entity named like the region (category ``table_area``: no geoms, its box
 is the region's ``:ranges``). A stack (On an object that is itself placed) is
 solved bottom first by the expert. A region that is a part of a fixture with
-its own joint or box (a cabinet's drawer, a caddy's compartment;
+its own joint or box (a cabinet's drawer, a caddy's compartment, a shelf's layer;
 :data:`PARTS`) is an entity of its own named like the region
 (``wooden_cabinet_1_top_region``), standing where its fixture stands.
 
@@ -305,12 +305,14 @@ YAW_OFFSET = {"wooden_cabinet3": -math.pi}
 # A LIBERO region of an entity (by region name) -> what it is on our proxy:
 #   "support": On X <region> means On X <entity>;  "container": In X <region> means In X <entity>;
 #   "part": the region is a part of the proxy that is an entity of its own, named like the region
-#   (PARTS: a cabinet's drawer, which Open / Close act on and things go In; a caddy's compartment).
+#   (PARTS: a cabinet's drawer, which Open / Close act on and things go In; a caddy's compartment;
+#   a shelf's layer: LIBERO's "top_region" is the upper layer inside, its "top_side" the top board).
 # Region names of a proxy missing here are unsupported, with the reason in REGION_UNSUPPORTED.
 PARTS = {
     cabinet: {f"{level}_region": f"{cabinet}_{level}_drawer" for level in categories.CABINET3_SLOTS}
     for cabinet in ("wooden_cabinet3", "white_cabinet3")
 }
+PARTS["wooden_two_layer_shelf"] = {f"{lv}_region": f"wooden_two_layer_shelf_{lv}_layer" for lv in categories.SHELF_LAYERS}
 PARTS["desk_caddy"] = {f"{side}_contain_region": f"desk_caddy_{side}_compartment" for side in categories.CADDY_COMPARTMENTS}
 _CABINET_REGIONS = {"top_side": "support", **{r: "part" for r in PARTS["wooden_cabinet3"]}}
 REGION_ROLES = {
@@ -320,14 +322,10 @@ REGION_ROLES = {
     "plate": {},
     "wooden_cabinet3": _CABINET_REGIONS,
     "white_cabinet3": _CABINET_REGIONS,
-    "wooden_two_layer_shelf": {"top_side": "support"},
-    "microwave": {"top_side": "support", "heating_region": "container"}, "wine_rack": {}, "desk_caddy": {r: "part" for r in PARTS["desk_caddy"]},
+    "wooden_two_layer_shelf": {"top_side": "support", **{r: "part" for r in PARTS["wooden_two_layer_shelf"]}},
+    "microwave": {"top_side": "support", "heating_region": "container"}, "wine_rack": {"top_region": "support"}, "desk_caddy": {r: "part" for r in PARTS["desk_caddy"]},
 }
-REGION_UNSUPPORTED = {
-    ("wooden_two_layer_shelf", "top_region"): "the shelf proxy is a solid block: its compartments are not modelled",
-    ("wooden_two_layer_shelf", "bottom_region"): "the shelf proxy is a solid block: its compartments are not modelled",
-    ("wine_rack", "top_region"): "the wine rack proxy is a solid block: its bottle slots are not modelled",
-}
+REGION_UNSUPPORTED: dict[tuple[str, str], str] = {}
 
 # LIBERO predicate -> ours.
 PREDICATE = {"on": "On", "in": "In", "open": "Open", "close": "Close", "turnon": "TurnOn", "turnoff": "TurnOff"}

@@ -100,6 +100,10 @@ class FixtureCategory:
     # open -y side, at ``floor`` (its floor's top above the body origin).
     front_entry: bool = False
     floor: float = 0.0
+    # A support reached over an open front or walls (the shelf's top, the rack's socket): the expert
+    # carries things up until their bottom is ``carry_over`` above the body origin, then across (0: a
+    # straight carry from the lift).
+    carry_over: float = 0.0
 
 
 DARK = (0.12, 0.12, 0.13, 1.0)
@@ -345,19 +349,65 @@ for _colour, _rgba in (("wooden", WOOD), ("white", WHITE)):
             drop=(-_INNER3[0] + 0.04, 0.0, 0.0), clearance=CABINET3_TOP - _floor,
         )
 
-FIXTURES["wooden_two_layer_shelf"] = FixtureCategory(  # a solid block: its two compartments are not modelled
-    "wooden_two_layer_shelf", (Part("box", (0.09, 0.12, 0.1), (0.0, 0.0, 0.1), WOOD),),
-    footprint_radius=0.15, support=True, support_radius=0.06, top_height=0.2,
+# LIBERO's two-layer shelf, open towards -y at yaw 0 (LIBERO's files turn it to face the table's
+# centre: yaw 0 at +y, pi at -y): 24 cm wide, 18 cm deep, three 1 cm boards 17 cm apart inside (a
+# standing book, 14 cm, goes in upright with room to be carried 1.5 cm above the board), two side
+# walls and a back (the shell meets only the fingers). Its two layers are entities of their own
+# (``part``: "wooden_two_layer_shelf_1_top_region" on the middle board, "..._bottom_region" on the
+# bottom one), each owning the board it stands on (what goes In it meets that board); things go in
+# horizontally through the open front (``front_entry``). The top board is the shelf's own, a support
+# ("top_side"): things are carried up before across to it (``carry_over``: the open front and the
+# side walls would catch a diagonal carry, and a carry as high as other supports' is out of reach).
+SHELF_BOARDS = (0.0, 0.18, 0.36)  # bottom of each board above the table
+SHELF_BOARD = 0.01  # board thickness
+SHELF_TOP = SHELF_BOARDS[-1] + SHELF_BOARD
+_SHELF_HALF = (0.12, 0.09)  # outer half extents (x, y); the open front is at -y
+FIXTURES["wooden_two_layer_shelf"] = FixtureCategory(
+    "wooden_two_layer_shelf",
+    (Part("box", (_SHELF_HALF[0], _SHELF_HALF[1], 0.5 * SHELF_BOARD), (0.0, 0.0, SHELF_TOP - 0.5 * SHELF_BOARD), WOOD),
+     Part("box", (0.005, _SHELF_HALF[1], 0.5 * SHELF_TOP), (_SHELF_HALF[0] - 0.005, 0.0, 0.5 * SHELF_TOP), WOOD),
+     Part("box", (0.005, _SHELF_HALF[1], 0.5 * SHELF_TOP), (-_SHELF_HALF[0] + 0.005, 0.0, 0.5 * SHELF_TOP), WOOD),
+     Part("box", (_SHELF_HALF[0] - 0.01, 0.005, 0.5 * SHELF_TOP), (0.0, _SHELF_HALF[1] - 0.005, 0.5 * SHELF_TOP), WOOD)),
+    footprint_radius=math.hypot(*_SHELF_HALF), support=True, support_radius=0.06, top_height=SHELF_TOP,
+    carry_over=SHELF_TOP + 0.04,
 )
+SHELF_LAYERS = {"bottom": SHELF_BOARDS[0], "top": SHELF_BOARDS[1]}  # layer -> the board it stands on
+for _level, _board in SHELF_LAYERS.items():
+    _iy = _SHELF_HALF[1] - 0.005  # inside: from the open front to the back wall's inner face
+    FIXTURES[f"wooden_two_layer_shelf_{_level}_layer"] = FixtureCategory(
+        f"wooden_two_layer_shelf_{_level}_layer",
+        (Part("box", (_SHELF_HALF[0] - 0.01, _iy, 0.5 * SHELF_BOARD), (0.0, 0.0, -0.5 * SHELF_BOARD), WOOD),),  # its board
+        footprint_radius=0.0, part=True, part_pos=(0.0, -0.005, _board + SHELF_BOARD), container=True,
+        inner_half=(_SHELF_HALF[0] - 0.01, _iy), rim_height=SHELF_BOARDS[1] - SHELF_BOARDS[0] - SHELF_BOARD,
+        front_entry=True,
+    )
 
-# Fixtures that LIBERO's scenes hold but whose insides no supported task uses yet: solid blocks of
-# about their size (boxes: they collide with the fingers only). What they cannot do (a door, a
-# bottle slot, a compartment) is refused by suite/bddl.py with the reason.
-for _name, _half, _rgba in (
-    ("wine_rack", (0.09, 0.12, 0.08), WOOD),  # its slanted bottle slots are not modelled
-):
-    FIXTURES[_name] = FixtureCategory(_name, (Part("box", _half, (0.0, 0.0, _half[2]), _rgba),),
-                                      footprint_radius=math.hypot(_half[0], _half[1]) + 0.002)
+# LIBERO's wine rack, 18 x 24 x 16 cm: a block with a square socket sunk 6 cm into its top (its
+# "top_region"), where the wine bottle stands upright on the socket's floor (LIBERO lays the bottle in
+# a slanted slot; the expert keeps the gripper pointing down, so here it stands). The socket is
+# 10 cm square (the 6.8 cm bottle has 1.6 cm each side), its floor the support (``top_height``), its
+# walls four boxes around it; the rack meets the fingers and, through the goal's pairs, the bottle.
+WINE_RACK_TOP = 0.16
+WINE_RACK_SOCKET = (0.05, 0.10)  # (inner half width, floor top above the table)
+_RACK_HALF = (0.09, 0.12)
+
+
+def _wine_rack_parts() -> tuple[Part, ...]:
+    (hx, hy), (s, floor) = _RACK_HALF, WINE_RACK_SOCKET
+    wz, wh = 0.5 * (floor + WINE_RACK_TOP), 0.5 * (WINE_RACK_TOP - floor)
+    return (
+        Part("box", (hx, hy, 0.5 * floor), (0.0, 0.0, 0.5 * floor), WOOD),  # under the socket
+        Part("box", (0.5 * (hx - s), hy, wh), (0.5 * (hx + s), 0.0, wz), WOOD),  # walls along y
+        Part("box", (0.5 * (hx - s), hy, wh), (-0.5 * (hx + s), 0.0, wz), WOOD),
+        Part("box", (s, 0.5 * (hy - s), wh), (0.0, 0.5 * (hy + s), wz), WOOD),  # walls along x
+        Part("box", (s, 0.5 * (hy - s), wh), (0.0, -0.5 * (hy + s), wz), WOOD),
+    )
+
+
+FIXTURES["wine_rack"] = FixtureCategory(
+    "wine_rack", _wine_rack_parts(), footprint_radius=math.hypot(*_RACK_HALF) + 0.002,
+    support=True, support_radius=0.03, top_height=WINE_RACK_SOCKET[1], carry_over=WINE_RACK_TOP + 0.04,
+)
 
 # LIBERO's microwave (26 x 20 x 18 cm), facing -y at yaw 0 as LIBERO's does: a shell of boxes (floor,
 # roof, back, a side wall and a control panel) around a cavity (In: ``inner_half`` about the body's

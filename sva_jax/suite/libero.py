@@ -37,7 +37,7 @@ def expert_limit(task: Task) -> str | None:
     """Why the scripted expert (``sim/expert.py``) cannot solve ``task``, or None."""
     for atom in task.goal:
         target = categories.lookup(task.entity(atom.args[-1]).category)
-        if atom.predicate == "In" and getattr(target, "part", False) and target.joint is None:
+        if atom.predicate == "In" and getattr(target, "part", False) and target.joint is None and not target.front_entry:
             return (f"{atom.args[1]}: the expert does not yet land a standing book upright in a 5 cm caddy "
                     f"compartment (BUILD_NOTES.md: desk caddy)")
         if atom.predicate in ("On", "In"):
