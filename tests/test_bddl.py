@@ -129,10 +129,6 @@ def test_unbalanced_parenthesis(tmp_path):
     [
         ("libero90", "KITCHEN_SCENE7_put_the_white_bowl_on_the_plate.bddl", ":init",
          "(On white_bowl_1 microwave_1_top_side): only placements on the table"),
-        ("libero90", "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_under_the_cabinet_shelf.bddl", ":goal",
-         "wooden_two_layer_shelf_1_bottom_region: the shelf proxy is a solid block"),
-        ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl", ":goal",
-         "wine_rack_1_top_region: the wine rack proxy is a solid block: its bottle slots are not modelled"),
     ],
 )
 def test_unsupported_file_names_reason(suite, name, field, reason):
@@ -411,6 +407,80 @@ def test_microwave_door_opens_on_its_hinge_and_holds_what_is_put_inside():
     assert plan[0].anchor == sc.entities["white_yellow_mug_1"].site and plan[10].anchor == mw.pivot_site  # in, then shut
 
 
+SHELF_UNDER = "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_under_the_cabinet_shelf.bddl"
+
+
+def test_shelf_layers_take_a_standing_book_through_the_front():
+    """The two-layer shelf: two layers (entities named like LIBERO's regions) one above the other, open
+    at the front; In holds on the right board only, the top board is a support, and the expert slides
+    the book in edge first from the open side at the layer's height, the jaw across the opening."""
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates
+
+    t = bddl.to_task(bddl.parse(_bundled("libero90", SHELF_UNDER)))
+    bottom, top = "wooden_two_layer_shelf_1_bottom_region", "wooden_two_layer_shelf_1_top_region"
+    assert t.goal == (Atom("In", ("yellow_book_1", bottom)),)
+    assert {e.name for e in t.fixtures} == {"wooden_two_layer_shelf_1", top, bottom}
+    sc = scene_lib.build_scene([t])
+    d = mujoco.MjData(sc.mj_model)
+    mujoco.mj_kinematics(sc.mj_model, d)
+    floor = {n: np.array(d.xpos[sc.entities[n].body]) for n in (bottom, top)}
+    assert floor[top][2] - floor[bottom][2] == pytest.approx(categories.SHELF_BOARDS[1] - categories.SHELF_BOARDS[0])
+    assert floor[bottom][2] == pytest.approx(scene_lib.TABLE_Z + categories.SHELF_BOARD)
+    goal = predicates.goal_arrays(sc, t)
+    book = categories.OBJECTS["yellow_book"]
+    up = np.array([0.0, 0.0, book.base_offset])
+    holds = lambda p: bool(predicates.atom_values(goal, _forward_yaw(sc, "yellow_book_1", p, 0.5 * np.pi))[0])
+    assert holds(floor[bottom] + up)
+    assert not holds(floor[top] + up)  # the other layer
+    assert not holds(floor[bottom] + up + [0.0, -0.15, 0.0])  # in front of the shelf (it opens towards -y)
+    layer = categories.FIXTURES["wooden_two_layer_shelf_bottom_layer"]
+    assert 2 * book.top_height + 0.015 < layer.rim_height  # a standing book carried in 1.5 cm up clears the board above
+    phases = expert_lib.phases_for(sc, t)
+    site = sc.entities[bottom].site
+    inside = next(p for p in phases if p.anchor == site and p.offset[:2] == (0.0, 0.0))
+    outside = next(p for p in phases if p.anchor == site)
+    assert outside.offset[1] < -0.15 and inside.offset[2] == pytest.approx(outside.offset[2] - 0.12)  # from the front (-y)
+    bottom_edge = inside.offset[2] - book.grasp_height - book.base_offset  # the book's bottom above the board
+    assert 0.0 < bottom_edge < 0.03
+    assert phases[0].long_grasp and abs(phases[0].yaw) == pytest.approx(0.5 * np.pi)  # the jaw across the opening
+
+
+def test_shelf_top_and_wine_rack_are_reached_by_a_carry_up_then_across():
+    """On the shelf's top (37 cm) and into the wine rack's socket: the expert lifts the object until it
+    clears the fixture (``carry_over``) before carrying it across, so no diagonal carry meets a wall; the
+    wine bottle stands in the socket (On holds there, not on the rack's wall, not on the table)."""
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates
+
+    name = "STUDY_SCENE4_pick_up_the_book_on_the_left_and_place_it_on_top_of_the_shelf"
+    t = next(t for t in get_suite("libero90") if t.name == name)
+    sc = scene_lib.build_scene([t])
+    phases = expert_lib.phases_for(sc, t)
+    assert phases[4].anchor == sc.ee_site  # straight up from the lift
+    shelf = categories.FIXTURES["wooden_two_layer_shelf"]
+    book = categories.OBJECTS["yellow_book"]
+    assert phases[5].offset[2] - book.grasp_height - book.base_offset == pytest.approx(shelf.carry_over)
+
+    t = next(t for t in get_suite("libero90") if t.name == "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack")
+    assert t.goal == (Atom("On", ("wine_bottle_1", "wine_rack_1")),)
+    sc = scene_lib.build_scene([t])
+    d = mujoco.MjData(sc.mj_model)
+    mujoco.mj_kinematics(sc.mj_model, d)
+    rack = np.array(d.xpos[sc.entities["wine_rack_1"].body])
+    bottle = categories.OBJECTS["wine_bottle"]
+    goal = predicates.goal_arrays(sc, t)
+    holds = lambda p: bool(predicates.atom_values(goal, _forward_yaw(sc, "wine_bottle_1", p, 0.0))[0])
+    socket = rack + [0.0, 0.0, categories.WINE_RACK_SOCKET[1] + bottle.base_offset]
+    assert holds(socket)
+    assert not holds(rack + [0.07, 0.0, categories.WINE_RACK_TOP + bottle.base_offset])  # on a wall's top
+    assert not holds(rack + [0.0, 0.2, bottle.base_offset])  # on the table beside it
+    m = sc.mj_model
+    geom = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+    pairs = {frozenset((int(a), int(b))) for a, b in zip(m.pair_geom1, m.pair_geom2)}
+    assert all(frozenset((geom("wine_bottle_1_geom0"), geom(f"wine_rack_1_geom{k}"))) in pairs for k in range(5))
+
+
 def test_stack_cycle_is_refused(tmp_path):
     text = open(_bundled("libero90", STACK_IN_TRAY)).read()
     old = "(In akita_black_bowl_2 wooden_tray_1_contain_region)"
@@ -445,6 +515,9 @@ def test_expert_limit_reason_in_coverage():
     reason = cov["STUDY_SCENE2_pick_up_the_book_and_place_it_in_the_left_compartment_of_the_caddy.bddl"]
     assert reason.startswith("(expert) desk_caddy_1_left_contain_region") and "compartment" in reason
     assert cov["STUDY_SCENE1_pick_up_the_yellow_and_white_mug_and_place_it_to_the_right_of_the_caddy.bddl"] == "ok"
+    # the shelf's layers are modelled: what keeps the pan out of them is the pan's grasp
+    reason = cov["KITCHEN_SCENE9_put_the_frying_pan_under_the_cabinet_shelf.bddl"]
+    assert reason.startswith("(expert) chefmate_8_frypan_1") and "wide" in reason
 
 
 # --------------------------------------------------------------------- suites
