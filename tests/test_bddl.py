@@ -647,3 +647,28 @@ def test_expert_puts_a_bowl_in_the_bottom_drawer_and_closes_it_in_mjx():
     cabinet = np.asarray(data.xpos[env.scene.entities["white_cabinet_1"].body])
     assert float(data.qpos[drawer.qpos_adr]) < 0.03  # shut ...
     assert abs(bowl[0] - cabinet[0]) < 0.1 and abs(bowl[1] - cabinet[1]) < 0.12  # ... with the bowl inside the cabinet
+
+
+@pytest.mark.slow
+def test_expert_puts_a_book_under_the_shelf_in_mjx():
+    """A shelf layer end to end in MJX, one world: the standing book slid in edge first through the open
+    front onto the bottom board, under the middle one (one MJX compile)."""
+    from sva_jax.sim import env as env_lib
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import predicates, rollout
+
+    task = next(t for t in get_suite("libero90") if t.name == SHELF_UNDER[:-5])
+    env = env_lib.TabletopEnv([task], env_lib.EnvConfig(render=False))
+    tb, plans = env.task_batch([0]), expert_lib.plan_batch(env, [0])
+
+    @jax.jit
+    def run(keys, tb, plans):
+        return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=task.max_steps)
+
+    final, _ = run(jax.random.split(jax.random.PRNGKey(0), 1), tb, plans)
+    assert bool(final.success[0]), int(final.step[0])
+    data = jax.tree.map(lambda x: x[0], final.data)
+    assert np.asarray(predicates.atom_values(predicates.goal_arrays(env.scene, task), data))[0]
+    book = np.asarray(data.xpos[env.scene.entities["yellow_book_1"].body])
+    board = np.asarray(data.xpos[env.scene.entities["wooden_two_layer_shelf_1_bottom_region"].body])
+    assert board[2] < book[2] < board[2] + categories.FIXTURES["wooden_two_layer_shelf_bottom_layer"].rim_height

@@ -117,8 +117,8 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
     if slot is None:
         hx, hy = categories.half_extents(oc)
         pick = dict(align_yaw=boxy)
-        if long_grasp(oc):
-            pick = dict(align_yaw=True, long_grasp=True, turn=0.5 * math.pi if hx >= hy else 0.0)
+        if long_grasp(oc):  # the jaw (the gripper's y) across the box's thickness: turn 0 if its long side is x
+            pick = dict(align_yaw=True, long_grasp=True, turn=0.0 if hx >= hy else 0.5 * math.pi)
         lift = [
             Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
             Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
@@ -258,6 +258,7 @@ def _rot(yaw: float, x: float, y: float) -> tuple[float, float]:
     return c * x - s * y, s * x + c * y
 
 
+TURN_STEPS = 8  # a held book's quarter turn to the carry yaw takes about 9 control steps (MuJoCo C), mostly on the way
 DOOR_PULL = (0.3, 0.6, 0.9, 1.2)  # radians: where the hooked handle is led along its arc
 DOOR_PUSH_RADIUS = 0.15  # hinge -> where the closing push meets the door's outer face
 
@@ -318,8 +319,11 @@ def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
     jaw = _fold(yaw + 0.5 * math.pi)
     pick = dict(yaw=jaw)
     if long_grasp(oc):
+        jaw = jaw % math.pi  # of the two jaw yaws, +pi/2 for a book at yaw 0: -pi/2 ran the wrist into its limit
         hx, hy = categories.half_extents(oc)
-        pick = dict(align_yaw=True, long_grasp=True, turn=0.5 * math.pi if hx >= hy else 0.0, yaw=jaw)
+        # the jaw closes along the gripper's y: at the box's yaw (x side the long one), it closes across the
+        # thickness (turn 0); the other turn closed it along the 10 cm face, the pads pressed into its ends
+        pick = dict(align_yaw=True, long_grasp=True, turn=0.0 if hx >= hy else 0.5 * math.pi, yaw=jaw)
     high = max(g + 0.09, tc.top_height + 0.05 - oc.base_offset)  # the first run found the way down brushing the open door shut
     return [
         Phase(o.site, (0.0, 0.0, high), OPEN, speed=1.0, tol=0.012, **pick),
@@ -327,7 +331,8 @@ def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
         Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
         Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015, yaw=jaw),
         Phase(t.site, out(z + 0.12), CLOSE, speed=0.8, tol=0.012, yaw=jaw),
-        Phase(t.site, out(z), CLOSE, speed=0.4, tol=0.008, yaw=jaw),
+        # a book turns a quarter turn from its grasp to the carry yaw: in front of the opening until it has
+        Phase(t.site, out(z), CLOSE, speed=0.4, tol=0.008, min_steps=TURN_STEPS if long_grasp(oc) else 0, yaw=jaw),
         Phase(t.site, inside, CLOSE, speed=0.3, tol=0.008, yaw=jaw),
         Phase(t.site, inside, OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=jaw),
         Phase(t.site, out(z), OPEN, speed=0.4, tol=0.012, yaw=jaw),
