@@ -435,7 +435,7 @@ def test_shelf_layers_take_a_standing_book_through_the_front():
     assert not holds(floor[top] + up)  # the other layer
     assert not holds(floor[bottom] + up + [0.0, -0.15, 0.0])  # in front of the shelf (it opens towards -y)
     layer = categories.FIXTURES["wooden_two_layer_shelf_bottom_layer"]
-    assert 2 * book.top_height + 0.015 < layer.rim_height  # a standing book carried in 1.5 cm up clears the board above
+    assert 2 * book.top_height + 0.022 < layer.rim_height - 0.005  # a standing book carried in 2.2 cm up clears the board above
     phases = expert_lib.phases_for(sc, t)
     site = sc.entities[bottom].site
     inside = next(p for p in phases if p.anchor == site and p.offset[:2] == (0.0, 0.0))
@@ -443,7 +443,8 @@ def test_shelf_layers_take_a_standing_book_through_the_front():
     assert outside.offset[1] < -0.15 and inside.offset[2] == pytest.approx(outside.offset[2] - 0.12)  # from the front (-y)
     bottom_edge = inside.offset[2] - book.grasp_height - book.base_offset  # the book's bottom above the board
     assert 0.0 < bottom_edge < 0.03
-    assert phases[0].long_grasp and abs(phases[0].yaw) == pytest.approx(0.5 * np.pi)  # the jaw across the opening
+    assert phases[3].yaw == pytest.approx(0.5 * np.pi)  # carried with the jaw across the opening
+    assert phases[0].long_grasp and phases[0].yaw == pytest.approx(0.25 * np.pi)  # grasped a quarter turn short of it
 
 
 def test_shelf_top_and_wine_rack_are_reached_by_a_carry_up_then_across():

@@ -313,7 +313,8 @@ def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
     oc, tc = categories.OBJECTS[o.category], categories.FIXTURES[t.category]
     g, yaw = oc.grasp_height, _yaw_of(task, target)
     front = -tc.inner_half[1]  # the opening (fixture frame: the open side is -y)
-    z = tc.floor + oc.base_offset + g + (0.015 if long_grasp(oc) else 0.008)
+    # a book 2.2 cm above the floor: in MJX it slid 1 cm down the jaw and caught the shelf board's edge
+    z = tc.floor + oc.base_offset + g + (0.022 if long_grasp(oc) else 0.008)
     out = lambda dz: (*_rot(yaw, 0.0, front - 0.12), dz)
     inside = (*_rot(yaw, 0.0, 0.0), z)
     jaw = _fold(yaw + 0.5 * math.pi)
@@ -323,7 +324,9 @@ def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
         hx, hy = categories.half_extents(oc)
         # the jaw closes along the gripper's y: at the box's yaw (x side the long one), it closes across the
         # thickness (turn 0); the other turn closed it along the 10 cm face, the pads pressed into its ends
-        pick = dict(align_yaw=True, long_grasp=True, turn=0.0 if hx >= hy else 0.5 * math.pi, yaw=jaw)
+        # grasped nearest a quarter turn short of the jaw (not at the jaw, where the two grasps tie and
+        # float noise picked a half turn of the wrist, the pads coming down on the book mid-turn)
+        pick = dict(align_yaw=True, long_grasp=True, turn=0.0 if hx >= hy else 0.5 * math.pi, yaw=jaw - 0.25 * math.pi)
     high = max(g + 0.09, tc.top_height + 0.05 - oc.base_offset)  # the first run found the way down brushing the open door shut
     return [
         Phase(o.site, (0.0, 0.0, high), OPEN, speed=1.0, tol=0.012, **pick),
