@@ -463,7 +463,7 @@ def test_shelf_top_and_wine_rack_are_reached_by_a_carry_up_then_across():
     book = categories.OBJECTS["yellow_book"]
     assert phases[5].offset[2] - book.grasp_height - book.base_offset == pytest.approx(shelf.carry_over)
 
-    t = next(t for t in get_suite("libero90") if t.name == "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack")
+    t = bddl.to_task(bddl.parse(_bundled("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl")))
     assert t.goal == (Atom("On", ("wine_bottle_1", "wine_rack_1")),)
     sc = scene_lib.build_scene([t])
     d = mujoco.MjData(sc.mj_model)
@@ -519,6 +519,9 @@ def test_expert_limit_reason_in_coverage():
     # the shelf's layers are modelled: what keeps the pan out of them is the pan's grasp
     reason = cov["KITCHEN_SCENE9_put_the_frying_pan_under_the_cabinet_shelf.bddl"]
     assert reason.startswith("(expert) chefmate_8_frypan_1") and "wide" in reason
+    # the wine rack's socket is modelled (see the carry test), the bottle's carry into it not yet in MJX
+    reason = cov["KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl"]
+    assert reason.startswith("(expert) wine_bottle_1") and "MJX" in reason
 
 
 # --------------------------------------------------------------------- suites

@@ -40,6 +40,9 @@ def expert_limit(task: Task) -> str | None:
         if atom.predicate == "In" and getattr(target, "part", False) and target.joint is None and not target.front_entry:
             return (f"{atom.args[1]}: the expert does not yet land a standing book upright in a 5 cm caddy "
                     f"compartment (BUILD_NOTES.md: desk caddy)")
+        if atom.predicate == "On" and target.name == "wine_rack":
+            return (f"{atom.args[0]}: the bottle slips out of the jaw on the carry over the rack in MJX "
+                    f"(0 / 10; MuJoCo C 10 / 10; BUILD_NOTES.md: wine rack)")
         if atom.predicate in ("On", "In"):
             obj = task.entity(atom.args[0])
             width = expert_lib.grasp_span(categories.OBJECTS[obj.category])
