@@ -656,7 +656,8 @@ def test_expert_puts_a_bowl_in_the_bottom_drawer_and_closes_it_in_mjx():
 @pytest.mark.slow
 def test_expert_puts_a_book_under_the_shelf_in_mjx():
     """A shelf layer end to end in MJX, one world: the standing book slid in edge first through the open
-    front onto the bottom board, under the middle one (one MJX compile)."""
+    front onto the bottom board, under the middle one (one MJX compile: 170 s on the 2-core CPU at load 10,
+    37 s of it CPU time)."""
     from sva_jax.sim import env as env_lib
     from sva_jax.sim import expert as expert_lib
     from sva_jax.sim import predicates, rollout
