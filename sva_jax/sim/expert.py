@@ -322,10 +322,10 @@ def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
     if long_grasp(oc):
         jaw = jaw % math.pi  # of the two jaw yaws, +pi/2 for a book at yaw 0: -pi/2 ran the wrist into its limit
         hx, hy = categories.half_extents(oc)
-        # the jaw closes along the gripper's y: at the box's yaw (x side the long one), it closes across the
-        # thickness (turn 0); the other turn closed it along the 10 cm face, the pads pressed into its ends
-        # grasped nearest a quarter turn short of the jaw (not at the jaw, where the two grasps tie and
-        # float noise picked a half turn of the wrist, the pads coming down on the book mid-turn)
+        # The jaw closes along the gripper's y, so turn 0 (for a long x side) closes it across the thickness
+        # (the other turn closed it along the 10 cm face, the pads pressed into its ends). Of the two grasps,
+        # the one nearest a quarter turn short of the carry yaw: at the carry yaw itself they tie, and float
+        # noise chose a half turn of the wrist that brought a pad down on the book.
         pick = dict(align_yaw=True, long_grasp=True, turn=0.0 if hx >= hy else 0.5 * math.pi, yaw=jaw - 0.25 * math.pi)
     high = max(g + 0.09, tc.top_height + 0.05 - oc.base_offset)  # the first run found the way down brushing the open door shut
     return [
@@ -334,7 +334,7 @@ def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
         Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
         Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015, yaw=jaw),
         Phase(t.site, out(z + 0.12), CLOSE, speed=0.8, tol=0.012, yaw=jaw),
-        # a book turns a quarter turn from its grasp to the carry yaw: in front of the opening until it has
+        # a book turns a quarter turn from its grasp to the carry yaw: it waits in front of the opening
         Phase(t.site, out(z), CLOSE, speed=0.4, tol=0.008, min_steps=TURN_STEPS if long_grasp(oc) else 0, yaw=jaw),
         Phase(t.site, inside, CLOSE, speed=0.3, tol=0.008, yaw=jaw),
         Phase(t.site, inside, OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=jaw),
