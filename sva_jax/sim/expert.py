@@ -117,13 +117,17 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
     if slot is None:
         hx, hy = categories.half_extents(oc)
         pick = dict(align_yaw=boxy)
-        if long_grasp(oc):
-            pick = dict(align_yaw=True, long_grasp=True, turn=0.5 * math.pi if hx >= hy else 0.0)
-        return [
+        if long_grasp(oc):  # the jaw (the gripper's y) across the box's thickness: turn 0 if its long side is x
+            pick = dict(align_yaw=True, long_grasp=True, turn=0.0 if hx >= hy else 0.5 * math.pi)
+        lift = [
             Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
             Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
             Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
             Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015),
+        ]
+        if getattr(tc, "carry_over", 0.0) and not into:
+            return lift + _carry_over(scene, o, t, oc, tc, release)
+        return lift + [
             Phase(t.site, (0.0, 0.0, max(above, g + 0.14)), CLOSE, speed=0.8, tol=0.012),
             Phase(t.site, (0.0, 0.0, release), CLOSE, speed=0.4, tol=0.008),
             Phase(t.site, (0.0, 0.0, release), OPEN, speed=0.2, tol=1.0, min_steps=6),
@@ -147,6 +151,26 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
         Phase(t.site, (dx, dy, release), CLOSE, speed=0.3, tol=0.004, min_steps=6, yaw=yaw, held=o.site),
         Phase(t.site, (dx, dy, release), OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=yaw),
         Phase(t.site, (dx, dy, release + 0.12), OPEN, speed=0.6, tol=0.02, yaw=yaw),
+    ]
+
+
+def _carry_over(scene, o, t, oc: categories.ObjectCategory, tc: categories.FixtureCategory,
+                release: float) -> list[Phase]:
+    """After the lift, On a fixture with ``carry_over`` (the shelf's top, the rack's socket): straight up
+    until the object's bottom is ``carry_over`` above the fixture's origin (from the TCP, which the lift
+    left ``base_offset + g + 0.14`` above the table), across at that height (slowly: a fast carry swung
+    the 22 cm wine bottle 16 degrees in the jaw, and it came down on the socket's wall), its centre held
+    over the support's until it hangs still, down, and a short rise after the release (the top of the
+    shelf is near the arm's reach)."""
+    high = tc.carry_over + oc.base_offset + oc.grasp_height
+    lifted = oc.base_offset + oc.grasp_height + 0.14
+    return [
+        Phase(scene.ee_site, (0.0, 0.0, max(0.0, high - lifted)), CLOSE, speed=0.6, tol=0.015),
+        Phase(t.site, (0.0, 0.0, high), CLOSE, speed=0.4, tol=0.012),
+        Phase(t.site, (0.0, 0.0, high), CLOSE, speed=0.2, tol=0.004, min_steps=8, held=o.site),
+        Phase(t.site, (0.0, 0.0, release), CLOSE, speed=0.3, tol=0.006, min_steps=6, held=o.site),
+        Phase(t.site, (0.0, 0.0, release), OPEN, speed=0.2, tol=1.0, min_steps=6),
+        Phase(t.site, (0.0, 0.0, release + 0.06), OPEN, speed=0.6, tol=0.02),
     ]
 
 
@@ -234,6 +258,7 @@ def _rot(yaw: float, x: float, y: float) -> tuple[float, float]:
     return c * x - s * y, s * x + c * y
 
 
+TURN_STEPS = 8  # a held book's quarter turn to the carry yaw takes about 9 control steps (MuJoCo C), mostly on the way
 DOOR_PULL = (0.3, 0.6, 0.9, 1.2)  # radians: where the hooked handle is led along its arc
 DOOR_PUSH_RADIUS = 0.15  # hinge -> where the closing push meets the door's outer face
 
@@ -277,24 +302,31 @@ def _door(scene, task: Task, fixture: str, open_: bool, start: float) -> list[Ph
 
 
 def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
-    """Pick ``obj`` and put it In a container closed above (``front_entry``: the microwave's cavity):
-    picked from above the container's top (an open door stands beside it), carried to 12 cm in front
-    of the opening, lowered to just above the floor, slid in horizontally to the centre, released,
-    and the hand backs out (only the finger pads collide, so the hand may pass a roof). The jaw lies
-    across the opening; a box too long for the jaw (a standing book) is gripped across its short
-    side with the jaw along the way in, so that its face lies across the opening."""
+    """Pick ``obj`` and put it In a container closed above (``front_entry``: the microwave's cavity, a
+    shelf's layer): picked from above the container's top (an open door stands beside it), carried to
+    12 cm in front of the opening, lowered to just above the floor, slid in horizontally to the centre,
+    released, and the hand backs out (only the finger pads collide, so the hand may pass a roof or a
+    board). The jaw lies across the opening, so the opened pads slide out past what they held; a box
+    too long for the jaw (a standing book) is gripped across its short side, so it goes in edge first,
+    its face along the way in (with the jaw along the way in, the far pad would drag it back out)."""
     o, t = scene.entities[obj], scene.entities[target]
     oc, tc = categories.OBJECTS[o.category], categories.FIXTURES[t.category]
     g, yaw = oc.grasp_height, _yaw_of(task, target)
     front = -tc.inner_half[1]  # the opening (fixture frame: the open side is -y)
-    z = tc.floor + oc.base_offset + g + (0.015 if long_grasp(oc) else 0.008)
+    # a book 2.2 cm above the floor: in MJX it slid 1 cm down the jaw and caught the shelf board's edge
+    z = tc.floor + oc.base_offset + g + (0.022 if long_grasp(oc) else 0.008)
     out = lambda dz: (*_rot(yaw, 0.0, front - 0.12), dz)
     inside = (*_rot(yaw, 0.0, 0.0), z)
-    jaw = _fold(yaw + (0.0 if long_grasp(oc) else 0.5 * math.pi))
+    jaw = _fold(yaw + 0.5 * math.pi)
     pick = dict(yaw=jaw)
     if long_grasp(oc):
+        jaw = jaw % math.pi  # of the two jaw yaws, +pi/2 for a book at yaw 0: -pi/2 ran the wrist into its limit
         hx, hy = categories.half_extents(oc)
-        pick = dict(align_yaw=True, long_grasp=True, turn=0.5 * math.pi if hx >= hy else 0.0, yaw=jaw)
+        # The jaw closes along the gripper's y, so turn 0 (for a long x side) closes it across the thickness
+        # (the other turn closed it along the 10 cm face, the pads pressed into its ends). Of the two grasps,
+        # the one nearest a quarter turn short of the carry yaw: at the carry yaw itself they tie, and float
+        # noise chose a half turn of the wrist that brought a pad down on the book.
+        pick = dict(align_yaw=True, long_grasp=True, turn=0.0 if hx >= hy else 0.5 * math.pi, yaw=jaw - 0.25 * math.pi)
     high = max(g + 0.09, tc.top_height + 0.05 - oc.base_offset)  # the first run found the way down brushing the open door shut
     return [
         Phase(o.site, (0.0, 0.0, high), OPEN, speed=1.0, tol=0.012, **pick),
@@ -302,7 +334,8 @@ def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
         Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
         Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015, yaw=jaw),
         Phase(t.site, out(z + 0.12), CLOSE, speed=0.8, tol=0.012, yaw=jaw),
-        Phase(t.site, out(z), CLOSE, speed=0.4, tol=0.008, yaw=jaw),
+        # a book turns a quarter turn from its grasp to the carry yaw: it waits in front of the opening
+        Phase(t.site, out(z), CLOSE, speed=0.4, tol=0.008, min_steps=TURN_STEPS if long_grasp(oc) else 0, yaw=jaw),
         Phase(t.site, inside, CLOSE, speed=0.3, tol=0.008, yaw=jaw),
         Phase(t.site, inside, OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=jaw),
         Phase(t.site, out(z), OPEN, speed=0.4, tol=0.012, yaw=jaw),
