@@ -28,7 +28,7 @@ from sva_jax.sim import hand as hand_lib
 from sva_jax.sim import predicates
 from sva_jax.sim import scene as scene_lib
 from sva_jax.suite import categories
-from sva_jax.suite.task import Task
+from sva_jax.suite.task import Task, support_height
 
 Array = Any
 
@@ -52,6 +52,7 @@ class TaskArrays:
     task_id: Array  # () int32: index into the env's task list
     region_lo: Array  # (n_obj, 3): x, y, yaw lower bounds (table coordinates)
     region_hi: Array  # (n_obj, 3)
+    support_z: Array  # (n_obj,) height above the table top of the surface each object starts on (a fixture's top; 0: the table)
     present: Array  # (n_obj,) bool: the object takes part in this task (else parked)
     fixture_init: Array  # (n_art,) initial articulation values
     goal: predicates.GoalArrays
@@ -120,12 +121,14 @@ class TabletopEnv:
         names = {e.name: e for e in task.objects}
         lo = np.zeros((len(self.object_names), 3), np.float32)
         hi = np.zeros_like(lo)
+        support_z = np.zeros(len(self.object_names), np.float32)
         present = np.zeros(len(self.object_names), bool)
         for i, n in enumerate(self.object_names):
             if n in names:
                 r = names[n].region
                 lo[i] = (r.x[0], r.y[0], r.yaw[0])
                 hi[i] = (r.x[1], r.y[1], r.yaw[1])
+                support_z[i] = support_height(task, names[n])
                 present[i] = True
         fixtures = {e.name: e for e in task.fixtures}
         init = []
@@ -134,7 +137,7 @@ class TabletopEnv:
             e = fixtures.get(n)
             init.append(joint.default if e is None or e.joint_init is None else e.joint_init)
         return TaskArrays(
-            task_id=np.int32(task_id), region_lo=lo, region_hi=hi, present=present,
+            task_id=np.int32(task_id), region_lo=lo, region_hi=hi, support_z=support_z, present=present,
             fixture_init=np.array(init, np.float32), goal=predicates.goal_arrays(self.scene, task),
             max_steps=np.int32(task.max_steps),
         )
@@ -146,10 +149,11 @@ class TabletopEnv:
 
     # --------------------------------------------------------------- dynamics
     def initial_qpos(self, rng: Array, task: TaskArrays) -> Array:
-        """Robot at home, objects sampled uniformly in their regions, fixtures at their initial values."""
+        """Robot at home, objects sampled uniformly in their regions at rest on what they start on (the table
+        or a fixture's top: ``task.support_z``), fixtures at their initial values."""
         u = jax.random.uniform(rng, task.region_lo.shape)
         xyyaw = task.region_lo + u * (task.region_hi - task.region_lo)
-        pos = jnp.concatenate([xyyaw[:, :2], scene_lib.TABLE_Z + self._obj_base[:, None]], axis=-1)
+        pos = jnp.concatenate([xyyaw[:, :2], (scene_lib.TABLE_Z + self._obj_base + task.support_z)[:, None]], axis=-1)
         pos = jnp.where(task.present[:, None], pos, self._park)
         quat = geometry.yaw_quat(jnp.where(task.present, xyyaw[:, 2], 0.0))
         qpos = jnp.asarray(self._home_qpos)

@@ -175,10 +175,17 @@ def _pair_geoms(e: Entity) -> list[tuple[str, categories.Part]]:
     return out
 
 
-def _pair_parts(spec: mujoco.MjSpec, a: Entity, b: Entity, done: set[tuple[str, str]]) -> None:
-    """Explicit contacts between every colliding part of ``a`` and of ``b`` (once per geom pair)."""
+def _top_geoms(e: Entity) -> list[tuple[str, categories.Part]]:
+    """(geom name, part) of a fixture's boxes whose top is the fixture's top (what stands on it rests on them)."""
+    cat = categories.FIXTURES[e.category]
+    return [(f"{e.name}_geom{i}", p) for i, p in enumerate(cat.parts)
+            if p.kind == "box" and abs(p.pos[2] + p.size[2] - cat.top_height) < 1e-6]
+
+
+def _pair_parts(spec: mujoco.MjSpec, a: Entity, b: Entity, done: set[tuple[str, str]], b_geoms=None) -> None:
+    """Explicit contacts between every colliding part of ``a`` and of ``b`` (or ``b_geoms``), once per geom pair."""
     for g1, pa in _pair_geoms(a):
-        for g2, pb in _pair_geoms(b):
+        for g2, pb in _pair_geoms(b) if b_geoms is None else b_geoms:
             if not (pa.collide and pb.collide) or (g1, g2) in done:
                 continue
             done.add((g1, g2))
@@ -186,8 +193,9 @@ def _pair_parts(spec: mujoco.MjSpec, a: Entity, b: Entity, done: set[tuple[str, 
 
 
 def _add_goal_pairs(spec: mujoco.MjSpec, tasks: Sequence[Task]) -> None:
-    """Explicit contacts between what an On / In goal places and where it goes, and between
-    objects that one task puts On / In the same target (they meet there)."""
+    """Explicit contacts between what an On / In goal places and where it goes, between
+    objects that one task puts On / In the same target (they meet there), and between an object
+    that starts on a fixture's top and that top."""
     done: set[tuple[str, str]] = set()
     shared: list[tuple[Entity, Entity]] = []
     for task in tasks:
@@ -199,6 +207,11 @@ def _add_goal_pairs(spec: mujoco.MjSpec, tasks: Sequence[Task]) -> None:
             shared += [tuple(sorted((a, b), key=lambda e: e.name)) for k, a in enumerate(objs) for b in objs[k + 1:]]
     for a, b in shared:  # after every goal pair: scenes without shared targets keep their pairs as they were
         _pair_parts(spec, a, b, done)
+    for task in tasks:  # last, for the same reason
+        for e in task.objects:
+            if e.support is not None:
+                f = task.entity(e.support)
+                _pair_parts(spec, e, f, done, _top_geoms(f))
 
 
 def _union_entities(scene_name: str, tasks: Sequence[Task]) -> list[Entity]:

@@ -329,6 +329,11 @@ REGION_UNSUPPORTED = {
     ("wine_rack", "top_region"): "the wine rack proxy is a solid block: its bottle slots are not modelled",
 }
 
+# An object that starts On a fixture's top (LIBERO's "microwave_1_top_side", a region without
+# :ranges) is placed uniformly in a square about the fixture's centre, of this fraction of the
+# fixture's support radius each way (so On the fixture holds at the start).
+SUPPORT_START_HALF = 0.5
+
 # LIBERO predicate -> ours.
 PREDICATE = {"on": "On", "in": "In", "open": "Open", "close": "Close", "turnon": "TurnOn", "turnoff": "TurnOff"}
 
@@ -364,6 +369,8 @@ def _shrink_to_clear(fixtures: tuple[Entity, ...], objects: tuple[Entity, ...]) 
     bodies = [f for f in fixtures if not (categories.is_area(f.category) or categories.is_part(f.category))]
     for i in range(len(objs)):
         for other in bodies + objs[:i]:
+            if objs[i].support == other.name:
+                continue  # it stands on the fixture's top
             j = objs.index(other) if other in objs else None
             for s in [1.0 - 0.1 * k for k in range(11)]:
                 a = _scaled(objs[i], s)
@@ -374,6 +381,32 @@ def _shrink_to_clear(fixtures: tuple[Entity, ...], objects: tuple[Entity, ...]) 
                         objs[j] = b
                     break
     return tuple(objs)
+
+
+def _start_support(problem: BDDLProblem, proxy: dict[str, str], resolve, args, text: str, placed: set[str]) -> str:
+    """The fixture an ``(On obj fixture_region)`` init atom starts ``obj`` on (a support region of a
+    fixture that stands on the table: its top); UnsupportedTask names what else it is."""
+    obj, region = args
+    file = problem.file
+    if obj not in problem.objects or obj not in proxy:
+        raise UnsupportedTask(file, ":init", f"{text}: only objects start on a fixture's top")
+    if obj in placed:
+        raise UnsupportedTask(file, ":init", f"{text}: {obj} is placed twice")
+    target, role = resolve(region, ":init", text)
+    if role != "support" or target not in problem.fixtures:
+        raise UnsupportedTask(file, ":init", f"{text}: an object starts on the table or a fixture's top, "
+                              f"{region} is a {role} of {'an object' if target in problem.objects else target}")
+    return target
+
+
+def _support_region(problem: BDDLProblem, category: str, fixture_region: Region | None, fixture: str) -> Region:
+    """Where an object that starts on ``fixture``'s top is sampled: a square about the fixture's
+    centre (:data:`SUPPORT_START_HALF` of its support radius each way), yaw 0."""
+    if fixture_region is None:
+        raise UnsupportedTask(problem.file, ":init", f"{fixture} has no (On {fixture} <table region>) placement")
+    half = SUPPORT_START_HALF * categories.FIXTURES[category].support_radius
+    cx, cy = fixture_region.center
+    return Region((cx - half, cx + half), (cy - half, cy + half))
 
 
 def split_name(file: str) -> tuple[str, str]:
@@ -433,6 +466,7 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
     # Placement regions and initial joint values from :init.
     regions: dict[str, Region] = {}
     joint_init: dict[str, float] = {}
+    supports: dict[str, str] = {}  # object -> the fixture whose top it starts on
     for atom in problem.init:
         pred, args = atom[0].lower(), atom[1:]
         text = f"({' '.join(atom)})"
@@ -450,6 +484,8 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
             yaw = r.yaw[0] if r.yaw else (0.0, 0.0)
             off = YAW_OFFSET.get(proxy[ent], 0.0)
             regions[ent] = Region((x0, x1), (y0, y1), (yaw[0] + off, yaw[1] + off))
+        elif pred == "on" and args[1] in problem.regions:
+            supports[args[0]] = _start_support(problem, proxy, resolve, args, text, placed=set(regions) | set(supports))
         elif pred in ("open", "close", "turnon", "turnoff"):
             ent = args[0]
             if ent in problem.regions:
@@ -464,7 +500,10 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
                 raise UnsupportedTask(file, ":init", f"{text}: {ent}'s articulation is a {joint.role}")
             joint_init[ent] = _articulated_on(joint) if pred in ("open", "turnon") else joint.default
         else:
-            raise UnsupportedTask(file, ":init", f"{text}: only placements on the table and joint states are modelled")
+            raise UnsupportedTask(file, ":init", f"{text}: only placements on the table or a fixture's top and "
+                                  f"joint states are modelled")
+    for obj, fixture in supports.items():  # after the loop: the fixture may be placed after what stands on it
+        regions[obj] = _support_region(problem, proxy[fixture], regions.get(fixture), fixture)
     for inst, names in parts.items():  # a part stands where its fixture stands
         for n in names:
             if inst in regions:
@@ -546,7 +585,7 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
             raise UnsupportedTask(file, ":goal", f"{a}: a row on an object that is itself moved is not modelled")
 
     def entity(inst: str) -> Entity:
-        return Entity(inst, proxy[inst], regions[inst], joint_init=joint_init.get(inst))
+        return Entity(inst, proxy[inst], regions[inst], joint_init=joint_init.get(inst), support=supports.get(inst))
 
     fixtures = tuple(entity(p) for n in problem.fixtures if n in proxy for p in [n] + parts.get(n, []))
     fixtures += tuple(areas.values())

@@ -28,7 +28,7 @@ import numpy as np
 
 from sva_jax.sim import scene as scene_lib
 from sva_jax.suite import bddl, categories
-from sva_jax.suite.task import Task, TaskSpecError
+from sva_jax.suite.task import Task, TaskSpecError, support_height
 
 USAGE = "usage: python -m sva_jax.suite check FILE.bddl [FILE ...]"
 PENETRATION_TOLERANCE = 0.002  # m: a sampled initial state may not sink an object deeper into what it touches
@@ -58,12 +58,13 @@ class CheckResult:
 
 def sample_qpos(scene: scene_lib.Scene, task: Task, rng: np.random.Generator) -> np.ndarray:
     """One initial configuration of ``task`` with NumPy (the rule of ``TabletopEnv.initial_qpos``: robot
-    at home, each object uniform in its region at rest on the table, fixtures at their initial values)."""
+    at home, each object uniform in its region at rest on the table or its fixture's top, fixtures at their
+    initial values)."""
     q = np.array(scene.home_qpos)
     for e in task.objects:
         idx = scene.entities[e.name]
         x, y, yaw = (rng.uniform(lo, hi) for lo, hi in (e.region.x, e.region.y, e.region.yaw))
-        z = scene_lib.TABLE_Z + categories.OBJECTS[e.category].base_offset
+        z = scene_lib.TABLE_Z + support_height(task, e) + categories.OBJECTS[e.category].base_offset
         q[idx.qpos_adr : idx.qpos_adr + 7] = (x, y, z, math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
     for e in task.fixtures:
         idx = scene.entities[e.name]

@@ -55,6 +55,9 @@ class Entity:
     # Initial articulation value for fixtures with a joint (e.g. drawer opening in metres,
     # knob angle in radians); None = the category's default (closed / off).
     joint_init: float | None = None
+    # The fixture whose top an object starts on (the microwave's roof), None = the table. Its
+    # ``region`` is then where it stands on that top (table coordinates, x / y).
+    support: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,6 +103,13 @@ def placements(goal: tuple[Atom, ...] | list[Atom]) -> dict[str, list[Atom]]:
         if atom.predicate in ("On", "In"):
             out.setdefault(atom.args[1], []).append(atom)
     return out
+
+
+def support_height(task: Task, entity: Entity) -> float:
+    """Height above the table top of the surface ``entity`` starts on: its support fixture's top, 0 on the table."""
+    if entity.support is None:
+        return 0.0
+    return categories.FIXTURES[task.entity(entity.support).category].top_height
 
 
 def region_distance(a: Entity, b: Entity) -> float:
@@ -161,6 +171,11 @@ def validate(task: Task) -> None:
                     raise TaskSpecError(
                         name, f"{where}.joint_init", f"{e.joint_init} outside the joint range {joint.range}"
                     )
+    for i, e in enumerate(task.objects):
+        _check_support(task, f"objects[{i}].support", e)
+    for i, e in enumerate(task.fixtures):
+        if e.support is not None:
+            raise TaskSpecError(name, f"fixtures[{i}].support", "fixtures stand on the table")
     if not task.goal:
         raise TaskSpecError(name, "goal", "a goal needs at least one predicate")
     for i, atom in enumerate(task.goal):
@@ -176,6 +191,17 @@ def validate(task: Task) -> None:
                 raise TaskSpecError(name, where, f"{arg!r} is not an object or fixture of the task")
         _check_atom_types(task, where, atom)
     _check_overlaps(task)
+
+
+def _check_support(task: Task, where: str, e: Entity) -> None:
+    """An object's initial support is a fixture of the task with a top to stand on (not a drawer or an area)."""
+    if e.support is None:
+        return
+    spec = next((categories.FIXTURES[f.category] for f in task.fixtures if f.name == e.support), None)
+    if spec is None:
+        raise TaskSpecError(task.name, where, f"{e.support!r} is not a fixture of the task")
+    if not spec.support or spec.area or spec.part:
+        raise TaskSpecError(task.name, where, f"{e.support!r} ({spec.name}) has no top to start on")
 
 
 def _check_atom_types(task: Task, where: str, atom: Atom) -> None:
@@ -207,6 +233,8 @@ def _check_overlaps(task: Task) -> None:
                 continue  # an area is a box on the table, not a body: objects may start inside it
             if categories.is_part(a.category) or categories.is_part(b.category):
                 continue  # a drawer lies within its cabinet's footprint
+            if a.support == b.name or b.support == a.name:
+                continue  # an object on a fixture's top stands within its footprint
             ra = categories.lookup(a.category).footprint_radius
             rb = categories.lookup(b.category).footprint_radius
             gap = region_distance(a, b)
