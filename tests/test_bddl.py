@@ -2,6 +2,7 @@
 
 import dataclasses
 import os
+import re
 import types
 
 import jax
@@ -11,7 +12,7 @@ import pytest
 
 from sva_jax.sim import scene as scene_lib
 from sva_jax.suite import Atom, bddl, categories, get_suite, libero, scenes
-from sva_jax.suite.task import validate
+from sva_jax.suite.task import TaskSpecError, validate
 
 STOVE_MOKA = "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it.bddl"
 CABINET = "KITCHEN_SCENE10_close_the_top_drawer_of_the_cabinet_and_put_the_black_bowl_on_top_of_it.bddl"
@@ -23,8 +24,8 @@ def _bundled(suite: str, name: str) -> str:
     return path
 
 
-def _variant(tmp_path, old: str, new: str, name: str = STOVE_MOKA) -> str:
-    text = open(_bundled("libero10", name)).read()
+def _variant(tmp_path, old: str, new: str, name: str = STOVE_MOKA, suite: str = "libero10") -> str:
+    text = open(_bundled(suite, name)).read()
     assert old in text
     path = tmp_path / name
     path.write_text(text.replace(old, new))
@@ -127,8 +128,6 @@ def test_unbalanced_parenthesis(tmp_path):
 @pytest.mark.parametrize(
     "suite, name, field, reason",
     [
-        ("libero90", "KITCHEN_SCENE7_put_the_white_bowl_on_the_plate.bddl", ":init",
-         "(On white_bowl_1 microwave_1_top_side): only placements on the table"),
         ("libero90", "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_under_the_cabinet_shelf.bddl", ":goal",
          "wooden_two_layer_shelf_1_bottom_region: the shelf proxy is a solid block"),
         ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl", ":goal",
@@ -183,6 +182,70 @@ def test_unsupported_in_a_well_formed_variant(tmp_path):
                     "(On moka_pot_1 kitchen_table_moka_pot_init_region) (In moka_pot_1 chefmate_8_frypan_1)")
     with pytest.raises(bddl.UnsupportedTask, match=r"\(:init\) \(In moka_pot_1 chefmate_8_frypan_1\)"):
         bddl.to_task(bddl.parse(path))
+
+
+MICROWAVE_TOP = "KITCHEN_SCENE7_put_the_white_bowl_on_the_plate.bddl"
+
+
+def test_bowl_starts_on_the_microwave_top():
+    """(On white_bowl_1 microwave_1_top_side) in :init: the bowl stands on the microwave's roof, x / y in a
+    square about its centre, its start height from the support (the env's and the checker's), paired with
+    the roof only, and it stays there (MuJoCo C, 1 s)."""
+    from sva_jax.sim import env as env_lib
+    from sva_jax.suite import check, task as task_lib
+
+    t = bddl.to_task(bddl.parse(_bundled("libero90", MICROWAVE_TOP)))
+    bowl, mw, plate = t.entity("white_bowl_1"), t.entity("microwave_1"), t.entity("plate_1")
+    assert bowl.support == "microwave_1" and plate.support is None
+    microwave = categories.FIXTURES["microwave"]
+    half = bddl.SUPPORT_START_HALF * microwave.support_radius
+    np.testing.assert_allclose(bowl.region.center, mw.region.center, atol=1e-9)
+    np.testing.assert_allclose([bowl.region.x[1] - bowl.region.x[0], bowl.region.y[1] - bowl.region.y[0]], [2 * half] * 2)
+    assert task_lib.support_height(t, bowl) == microwave.top_height and task_lib.support_height(t, plate) == 0.0
+    sc = scene_lib.build_scene([t])
+    m = sc.mj_model
+    geom = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+    pairs = {frozenset(p) for p in zip(m.pair_geom1, m.pair_geom2)}
+    roof = [k for k, p in enumerate(microwave.parts) if p.pos[2] + p.size[2] == pytest.approx(microwave.top_height)]
+    assert pairs == {frozenset((geom("white_bowl_1_geom0"), geom(f"microwave_1_geom{k}"))) for k in roof} | {
+        frozenset((geom("white_bowl_1_geom0"), geom("plate_1_geom0")))}
+    env = env_lib.TabletopEnv([t], env_lib.EnvConfig(render=False))
+    ta = env.task_arrays_list[0]
+    i = env.object_names.index("white_bowl_1")
+    np.testing.assert_allclose(ta.support_z, [microwave.top_height if n == "white_bowl_1" else 0.0 for n in env.object_names])
+    z = scene_lib.TABLE_Z + microwave.top_height + categories.OBJECTS["white_bowl"].base_offset
+    adr = sc.entities["white_bowl_1"].qpos_adr
+    for q in (np.asarray(env.initial_qpos(jax.random.PRNGKey(3), ta)), check.sample_qpos(sc, t, np.random.default_rng(3))):
+        assert q[adr + 2] == pytest.approx(z, abs=1e-6)
+        assert ta.region_lo[i, 0] <= q[adr] <= ta.region_hi[i, 0] and ta.region_lo[i, 1] <= q[adr + 1] <= ta.region_hi[i, 1]
+    d = mujoco.MjData(m)
+    d.qpos[:] = q
+    for _ in range(200):
+        mujoco.mj_step(m, d)
+    np.testing.assert_allclose(d.qpos[adr : adr + 3], q[adr : adr + 3], atol=2e-3)
+
+
+@pytest.mark.parametrize("old, new, reason", [
+    ("(On white_bowl_1 microwave_1_top_side)", "(On white_bowl_1 microwave_1_heating_region)",
+     "(On white_bowl_1 microwave_1_heating_region): an object starts on the table or a fixture's top, "
+     "microwave_1_heating_region is a container of microwave_1"),
+    ("(On white_bowl_1 microwave_1_top_side)", "(On white_bowl_1 microwave_1_top_side) (On plate_1 microwave_1_top_side)",
+     "(On plate_1 kitchen_table_plate_init_region): plate_1 is placed twice"),
+])
+def test_start_on_a_fixture_refusals(tmp_path, old, new, reason):
+    path = _variant(tmp_path, old, new, name=MICROWAVE_TOP, suite="libero90")
+    with pytest.raises(bddl.UnsupportedTask) as info:
+        bddl.to_task(bddl.parse(path))
+    assert info.value.field == ":init" and info.value.reason == reason
+
+
+def test_start_support_must_be_a_fixture_top():
+    t = bddl.to_task(bddl.parse(_bundled("libero90", MICROWAVE_TOP)))
+    for support, fragment in (("plate_1", "'plate_1' is not a fixture of the task"), ("nothing", "'nothing' is not a fixture")):
+        objects = tuple(dataclasses.replace(e, support=support) if e.name == "white_bowl_1" else e for e in t.objects)
+        field = f"objects[{[e.name for e in t.objects].index('white_bowl_1')}].support"
+        with pytest.raises(TaskSpecError, match=rf"field '{re.escape(field)}': {fragment}"):
+            dataclasses.replace(t, objects=objects)
 
 
 RIGHT_OF_PLATE = "LIVING_ROOM_SCENE6_put_the_chocolate_pudding_to_the_right_of_the_plate.bddl"

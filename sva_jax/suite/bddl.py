@@ -44,7 +44,7 @@ import os
 import re
 
 from sva_jax.suite import categories
-from sva_jax.suite.task import Atom, Entity, Region, Task, TaskSpecError, placements, region_distance
+from sva_jax.suite.task import Atom, Entity, Region, Task, TaskSpecError, footprint_gap, placements
 
 
 class BDDLError(ValueError):
@@ -345,9 +345,8 @@ def _articulated_on(joint: categories.Joint) -> float:
 
 
 def _gap(a: Entity, b: Entity) -> float:
-    """Closest distance between two regions minus the two bounding radii (< 0: may overlap)."""
-    radii = categories.lookup(a.category).footprint_radius + categories.lookup(b.category).footprint_radius
-    return region_distance(a, b) - radii
+    """Closest distance between two entities' footprints in their regions (< 0: may overlap)."""
+    return footprint_gap(a, b)
 
 
 def _scaled(e: Entity, s: float) -> Entity:
@@ -474,7 +473,7 @@ def to_task(problem: BDDLProblem, max_steps: int = 300) -> Task:
             ent, r = args[0], problem.regions[args[1]]
             if ent not in proxy:
                 raise UnsupportedTask(file, ":init", f"{text}: {ent} is not an object or fixture")
-            if ent in regions:
+            if ent in regions or ent in supports:
                 raise UnsupportedTask(file, ":init", f"{text}: {ent} is placed twice")
             if len(r.ranges) != 1:
                 raise UnsupportedTask(file, ":init", f"{text}: {r.name} needs exactly one :ranges box, has {len(r.ranges)}")
