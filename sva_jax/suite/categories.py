@@ -41,6 +41,12 @@ class ObjectCategory:
     top_height: float  # height of its top above the body origin
     footprint_radius: float  # bounding radius on the table (for region overlap checks)
     grasp_height: float = 0.0  # TCP height above the body origin for a top-down grasp
+    # Where the top-down grasp holds it, (x, y) in the body frame: the centre, or a handle along the
+    # body's x axis, which the jaw closes across (along the body's y); sim/expert.py turns it by the yaw.
+    grasp_point: tuple[float, float] = (0.0, 0.0)
+    # More bounding circles (x, y, radius) in the body frame beside the ``footprint_radius`` one about
+    # the origin (a pan's handle), for region overlap checks (suite/task.py: footprint_gap).
+    footprint_extra: tuple[tuple[float, float, float], ...] = ()
     support: bool = False  # something can be put On it
     support_radius: float = 0.0  # On: the supported object's centre must lie within this radius
     container: bool = False  # something can be put In it
@@ -178,7 +184,7 @@ OBJECTS: dict[str, ObjectCategory] = {
 
 # LIBERO's objects (libero90 / libero10), approximated by primitives of about their real size.
 # Mugs lose their handles, bottles and cartons are upright prisms / boxes, the frying pan is a
-# handle-less disc. Boxes keep their short side along y, across the gripper's jaw at yaw 0.
+# disc with a box for a handle. Boxes keep their short side along y, across the gripper's jaw at yaw 0.
 RED = (0.78, 0.12, 0.1, 1.0)
 YELLOW = (0.95, 0.8, 0.2, 1.0)
 OBJECTS.update({
@@ -204,10 +210,17 @@ OBJECTS.update({
             "moka_pot", (Part("prism", (0.032, 0.026, 0.045, 8), rgba=STEEL),), mass=0.3,
             base_offset=0.045, top_height=0.045, footprint_radius=0.036, grasp_height=0.015,
         ),
-        ObjectCategory(  # 8-inch pan without its handle (which would not fit LIBERO's layouts'
-            # bounding-radius check): too wide for the expert's centred top-down grasp
-            "chefmate_8_frypan", (Part("prism", (0.075, 0.09, 0.02, 16), rgba=DARK),),
-            mass=0.6, base_offset=0.02, top_height=0.02, footprint_radius=0.092, grasp_height=0.0,
+        ObjectCategory(  # 8-inch pan, 18 cm across, its handle a 3 x 3 cm bar along +x (towards the
+            # agentview camera at LIBERO's yaw 0) up to the rim's top, gripped across 3 cm from the rim,
+            # 12 cm from the centre. The mass is split evenly over the parts (sim/scene.py), the cooking
+            # surface (visual) included: a third in the handle. A light pan (0.25 kg): the jaw's grip on
+            # the handle must hold it level, 7.5 cm from its centre of mass.
+            "chefmate_8_frypan",
+            (Part("prism", (0.075, 0.09, 0.02, 16), rgba=DARK),
+             Part("prism", (0.07, 0.07, 0.001, 16), (0.0, 0.0, 0.02), (0.3, 0.3, 0.32, 1.0), collide=False),
+             Part("box", (0.05, 0.015, 0.015), (0.135, 0.0, 0.005), rgba=DARK)),
+            mass=0.25, base_offset=0.02, top_height=0.02, footprint_radius=0.092, grasp_height=0.005,
+            grasp_point=(0.12, 0.0), footprint_extra=((0.135, 0.0, 0.055),),
         ),
         ObjectCategory(  # a book standing on its bottom edge: 10 cm wide, 3 cm thick, 14 cm tall,
             # gripped near its top across its thickness (sim/expert.py: long_grasp)
@@ -427,6 +440,11 @@ for _side, (_cx, _cy, _ix, _iy) in CADDY_COMPARTMENTS.items():
 # (at the box centre, on the table top) has no geoms, nothing collides with it.
 TABLE_AREA = "table_area"
 FIXTURES[TABLE_AREA] = FixtureCategory(TABLE_AREA, (), footprint_radius=0.0, support=True, area=True)
+
+
+def footprint_circles(category: ObjectCategory | FixtureCategory) -> tuple[tuple[float, float, float], ...]:
+    """Bounding circles (x, y, radius) of a category on the table, in its body frame."""
+    return ((0.0, 0.0, category.footprint_radius),) + getattr(category, "footprint_extra", ())
 
 
 def is_area(category: str) -> bool:

@@ -114,9 +114,33 @@ def support_height(task: Task, entity: Entity) -> float:
 
 def region_distance(a: Entity, b: Entity) -> float:
     """Closest distance between two entities' placement regions (0 where they overlap)."""
-    dx = max(0.0, max(a.region.x[0], b.region.x[0]) - min(a.region.x[1], b.region.x[1]))
-    dy = max(0.0, max(a.region.y[0], b.region.y[0]) - min(a.region.y[1], b.region.y[1]))
+    return _box_distance(a.region, b.region)
+
+
+def _box_distance(a: Region, b: Region) -> float:
+    dx = max(0.0, max(a.x[0], b.x[0]) - min(a.x[1], b.x[1]))
+    dy = max(0.0, max(a.y[0], b.y[0]) - min(a.y[1], b.y[1]))
     return math.hypot(dx, dy)
+
+
+def _circles(e: Entity) -> list[tuple[Region, float]]:
+    """An entity's bounding circles as (region of their centres, radius): an off-centre circle turned by
+    the entity's yaw where that is fixed, else taken about the origin with its reach added."""
+    out = []
+    yaw = e.region.yaw[0]
+    for x, y, r in categories.footprint_circles(categories.lookup(e.category)):
+        if (x, y) == (0.0, 0.0) or e.region.yaw[1] != yaw:
+            out.append((e.region, r + math.hypot(x, y)))
+            continue
+        dx, dy = math.cos(yaw) * x - math.sin(yaw) * y, math.sin(yaw) * x + math.cos(yaw) * y
+        out.append((Region((e.region.x[0] + dx, e.region.x[1] + dx), (e.region.y[0] + dy, e.region.y[1] + dy)), r))
+    return out
+
+
+def footprint_gap(a: Entity, b: Entity) -> float:
+    """Closest distance between two entities' footprints (their categories' bounding circles) anywhere in
+    their placement regions; < 0 where they may overlap."""
+    return min(_box_distance(ra, rb) - r1 - r2 for ra, r1 in _circles(a) for rb, r2 in _circles(b))
 
 
 def _check_range(task: str, field: str, lo_hi, limit: float | None) -> None:
@@ -235,11 +259,9 @@ def _check_overlaps(task: Task) -> None:
                 continue  # a drawer lies within its cabinet's footprint
             if a.support == b.name or b.support == a.name:
                 continue  # an object on a fixture's top stands within its footprint
-            ra = categories.lookup(a.category).footprint_radius
-            rb = categories.lookup(b.category).footprint_radius
-            gap = region_distance(a, b)
-            if gap < ra + rb:
+            gap = footprint_gap(a, b)
+            if gap < 0.0:
                 raise TaskSpecError(
                     task.name, f"{b.name}.region",
-                    f"placement region can overlap {a.name!r} (closest gap {gap:.3f} m < {ra + rb:.3f} m)",
+                    f"placement region can overlap {a.name!r} (bounding circles {-gap:.3f} m too close)",
                 )
