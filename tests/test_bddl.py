@@ -493,17 +493,54 @@ def test_standing_book_is_gripped_across_its_thickness():
     assert 2 * max(categories.half_extents(book)) > expert_lib.MAX_GRASP_SPAN
     assert expert_lib.long_grasp(book) and expert_lib.grasp_span(book) == pytest.approx(0.03)
     assert not expert_lib.long_grasp(categories.OBJECTS["butter"])  # a box that fits keeps its old grasp
-    assert expert_lib.grasp_span(categories.OBJECTS["chefmate_8_frypan"]) > expert_lib.MAX_GRASP_SPAN
     t = bddl.to_task(bddl.parse(_bundled("libero90", "STUDY_SCENE4_pick_up_the_book_on_the_left_and_place_it_on_top_of_the_shelf.bddl")))
     assert libero.expert_limit(t) is None
     phases = expert_lib.phases_for(scene_lib.build_scene([t]), t)
     assert all(p.long_grasp and p.align_yaw for p in phases[:3]) and not phases[3].long_grasp
 
 
-def test_expert_limit_reason_in_coverage():
+PAN_FILES = ("KITCHEN_SCENE3_put_the_frying_pan_on_the_stove.bddl", "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_frying_pan_on_it.bddl",
+             "KITCHEN_SCENE9_put_the_frying_pan_on_top_of_the_cabinet.bddl",
+             "KITCHEN_SCENE9_turn_on_the_stove_and_put_the_frying_pan_on_it.bddl")
+
+
+def test_frying_pan_is_gripped_by_its_handle():
+    """The pan's handle: its bounding circle counts in the overlap checks (turned with the pan), the jaw spans
+    the handle's 3 cm at the category's grasp point, and the plan carries the pan by it at its yaw and lowers
+    it servoing the pan's own centre."""
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.suite.task import Entity, Region, footprint_gap
+
+    pan = categories.OBJECTS["chefmate_8_frypan"]
+    assert expert_lib.grasp_span(pan) == pytest.approx(0.03) and pan.grasp_point != (0.0, 0.0)
+    at = lambda name, cat, x, yaw=0.0: Entity(name, cat, Region((x, x), (0.0, 0.0), (yaw, yaw)))
+    hx, hy, hr = pan.footprint_extra[0]
+    x = hx + hr + categories.OBJECTS["cube"].footprint_radius - 0.005  # a cube 5 mm into the handle's circle
+    assert x > pan.footprint_radius + categories.OBJECTS["cube"].footprint_radius  # (clear of the disc's)
+    for yaw, sign in ((0.0, 1.0), (np.pi, -1.0)):
+        assert footprint_gap(at("pan", pan.name, 0.0, yaw), at("cube", "cube", sign * x)) == pytest.approx(-0.005)
+        assert footprint_gap(at("pan", pan.name, 0.0, yaw), at("cube", "cube", -sign * x)) > 0.0
     cov = libero.coverage("libero90")
-    reason = cov["KITCHEN_SCENE3_put_the_frying_pan_on_the_stove.bddl"]
-    assert reason.startswith("(expert) chefmate_8_frypan_1") and "wide" in reason
+    assert all(cov[f] == "ok" for f in PAN_FILES), [cov[f] for f in PAN_FILES]
+    t = bddl.to_task(bddl.parse(_bundled("libero90", PAN_FILES[0])))
+    sc = scene_lib.build_scene([t])
+    phases, site = expert_lib.phases_for(sc, t), sc.entities["chefmate_8_frypan_1"].site
+    assert all(p.grasp == pan.grasp_point and p.long_grasp and p.turn == 0.0 and p.anchor == site for p in phases[:3])
+    assert phases[5].held == site and phases[5].anchor == sc.entities["flat_stove_1"].site  # lowered by its centre
+    plan = expert_lib.make_plan(sc, t)
+    np.testing.assert_allclose(plan.grasp[:3], [pan.grasp_point] * 3)
+    assert not plan.grasp[8:].any()  # padding
+
+
+def test_expert_limit_reason_in_coverage(monkeypatch):
+    # a pan gripped at its centre is too wide for the jaw
+    pan = categories.OBJECTS["chefmate_8_frypan"]
+    monkeypatch.setitem(categories.OBJECTS, pan.name, dataclasses.replace(pan, grasp_point=(0.0, 0.0)))
+    t = bddl.to_task(bddl.parse(_bundled("libero90", PAN_FILES[0])))
+    reason = libero.expert_limit(t)
+    assert reason.startswith("chefmate_8_frypan_1: 18 cm wide") and "centred top-down grasp" in reason
+    monkeypatch.undo()
+    cov = libero.coverage("libero90")
     # the caddy's compartments are modelled (see the caddy test), the expert's carry into them is not yet reliable
     reason = cov["STUDY_SCENE2_pick_up_the_book_and_place_it_in_the_left_compartment_of_the_caddy.bddl"]
     assert reason.startswith("(expert) desk_caddy_1_left_contain_region") and "compartment" in reason

@@ -46,6 +46,7 @@ class Phase:
     long_grasp: bool = False  # align_yaw with the jaw across the box's long side (its x side if turn = pi/2)
     turn: float = 0.0  # long_grasp: pi/2 if the box's long side is its x side, 0 if its y side
     held: int = -1  # site of the held object: the waypoint's x, y are for it instead of the TCP
+    grasp: tuple[float, float] = (0.0, 0.0)  # a point (x, y) in the anchor's frame, turned by its yaw when latched (a handle)
 
 
 @jax.tree_util.register_dataclass
@@ -63,6 +64,7 @@ class Plan:
     long_grasp: Array  # (P,) bool
     turn: Array  # (P,)
     held: Array  # (P,) int32, -1 = none
+    grasp: Array  # (P, 2)
     num_phases: Array  # () int32
 
 
@@ -82,9 +84,14 @@ MAX_GRASP_SPAN = 2 * scene_lib.FINGER_MAX - GRASP_CLEARANCE
 
 
 def grasp_span(category: categories.ObjectCategory) -> float:
-    """What a centred top-down grasp of ``category`` spans: a box too long for the jaw (a standing
-    book) is gripped across its short side (:func:`long_grasp`), anything else across its widest
-    horizontal extent (the expert turns the jaw only to a box's frame)."""
+    """What a top-down grasp of ``category`` spans: at an off-centre grasp point (a pan's handle), the
+    y extent of the boxes there (the jaw closes along the body's y); centred, a box too long for the
+    jaw (a standing book) is gripped across its short side (:func:`long_grasp`), anything else across
+    its widest horizontal extent (the expert turns the jaw only to a box's frame)."""
+    if category.grasp_point != (0.0, 0.0):
+        x, y = category.grasp_point
+        return max((2 * p.size[1] for p in category.parts if p.kind == "box" and p.collide
+                    and abs(x - p.pos[0]) <= p.size[0] and abs(y - p.pos[1]) <= p.size[1]), default=math.inf)
     hx, hy = categories.half_extents(category)
     return 2 * min(hx, hy) if long_grasp(category) else 2 * max(hx, hy)
 
@@ -112,8 +119,7 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
         # a drawer: carried in over the cabinet's top (``clearance`` above the drawer's floor)
         above = max(above, getattr(tc, "clearance", 0.0) + oc.base_offset + g + 0.03)
     else:
-        release = tc.top_height + oc.base_offset + g + 0.012
-        above = tc.top_height + 2 * oc.base_offset + g + 0.06
+        release, above = _on_heights(oc, tc)
     if slot is None:
         hx, hy = categories.half_extents(oc)
         pick = dict(align_yaw=boxy)
@@ -148,6 +154,36 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
         Phase(t.site, (dx, dy, release), OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=yaw),
         Phase(t.site, (dx, dy, release + 0.12), OPEN, speed=0.6, tol=0.02, yaw=yaw),
     ]
+
+
+def _pick_at_point(scene, task: Task, obj: str, target: str) -> list[Phase]:
+    """Pick ``obj`` at its category's off-centre ``grasp_point`` (a pan's handle: the jaw across it, at
+    the object's yaw) and put it On ``target``: carried at that yaw to where the grasp point lies with
+    the object's centre over the target's (its yaw as planned), then lowered servoing the held object's
+    own centre (it may hang tilted in the jaw) and released there."""
+    o, t = scene.entities[obj], scene.entities[target]
+    oc, tc = categories.OBJECTS[o.category], categories.lookup(t.category)
+    g, point = oc.grasp_height, oc.grasp_point
+    release, above = _on_heights(oc, tc)
+    yaw = _yaw_of(task, obj)
+    jaw, (px, py) = _fold(yaw), _rot(yaw, *point)
+    pick = dict(align_yaw=True, long_grasp=True, turn=0.0, yaw=jaw, grasp=point)  # the jaw along the body's y
+    return [
+        Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
+        Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
+        Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
+        Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.3, tol=0.015, yaw=jaw, grasp=point),
+        Phase(t.site, (px, py, max(above, g + 0.14)), CLOSE, speed=0.4, tol=0.012, yaw=jaw),
+        Phase(t.site, (0.0, 0.0, release), CLOSE, speed=0.25, tol=0.006, min_steps=6, yaw=jaw, held=o.site),
+        Phase(t.site, (0.0, 0.0, release), OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=jaw, held=o.site),
+        Phase(t.site, (px, py, release + 0.12), OPEN, speed=0.6, tol=0.02, yaw=jaw),
+    ]
+
+
+def _on_heights(oc: categories.ObjectCategory, tc) -> tuple[float, float]:
+    """TCP heights above an On target's site: where ``oc`` is released, and the way over to it."""
+    g = oc.grasp_height
+    return tc.top_height + oc.base_offset + g + 0.012, tc.top_height + 2 * oc.base_offset + g + 0.06
 
 
 def _fold(angle: float) -> float:
@@ -363,6 +399,8 @@ def phases_for(scene, task: Task) -> list[Phase]:
         pred, args = atom.predicate, atom.args
         if pred == "In" and getattr(categories.lookup(task.entity(args[1]).category), "front_entry", False):
             phases += _into_cavity(scene, task, args[0], args[1])
+        elif pred == "On" and categories.OBJECTS[task.entity(args[0]).category].grasp_point != (0.0, 0.0):
+            phases += _pick_at_point(scene, task, args[0], args[1])
         elif pred in ("On", "In"):
             compartment = compartment_slot(task, atom)
             slot = slots.get(args[0]) or compartment
@@ -396,7 +434,8 @@ def make_plan(scene, task: Task) -> Plan:
         tol=arr(lambda p: p.tol, np.float32), min_steps=arr(lambda p: p.min_steps, np.int32),
         max_steps=arr(lambda p: p.max_steps, np.int32), align_yaw=arr(lambda p: p.align_yaw, bool),
         yaw=arr(lambda p: p.yaw, np.float32), long_grasp=arr(lambda p: p.long_grasp, bool),
-        turn=arr(lambda p: p.turn, np.float32), held=arr(lambda p: p.held, np.int32), num_phases=np.int32(n),
+        turn=arr(lambda p: p.turn, np.float32), held=arr(lambda p: p.held, np.int32),
+        grasp=arr(lambda p: p.grasp, np.float32), num_phases=np.int32(n),
     )
 
 
@@ -421,11 +460,15 @@ def act(env, plan: Plan, es: ExpertState, data) -> tuple[Array, ExpertState]:
     """The expert's 7-D action for one world, and its next state."""
     k = jnp.minimum(es.phase, plan.num_phases - 1)
     anchor = plan.anchor[k]
-    # Latch the anchor the first step of a phase.
-    latched = jnp.where(es.entered, es.latched, data.site_xpos[anchor])
     mat = data.site_xmat[anchor].reshape(3, 3)
+    anchor_yaw = jnp.arctan2(mat[1, 0], mat[0, 0])
+    # Latch the anchor (and the grasp point in its frame, turned by its yaw) the first step of a phase.
+    gx, gy = plan.grasp[k, 0], plan.grasp[k, 1]
+    c0, s0 = jnp.cos(anchor_yaw), jnp.sin(anchor_yaw)
+    point = data.site_xpos[anchor] + jnp.stack([c0 * gx - s0 * gy, s0 * gx + c0 * gy, jnp.zeros_like(gx)])
+    latched = jnp.where(es.entered, es.latched, point)
     # long_grasp: the jaw (along the gripper's y) across the box's long side, the solution nearest plan.yaw.
-    across = jnp.arctan2(mat[1, 0], mat[0, 0]) + plan.turn[k] - plan.yaw[k]
+    across = anchor_yaw + plan.turn[k] - plan.yaw[k]
     long_yaw = plan.yaw[k] + jnp.mod(across + jnp.pi / 2, jnp.pi) - jnp.pi / 2
     aligned = jnp.where(plan.long_grasp[k], long_yaw, _box_yaw(mat))
     yaw_now = jnp.where(plan.align_yaw[k], aligned, plan.yaw[k])

@@ -53,6 +53,9 @@ class ObjectCategory:
     inner_half: tuple[float, float] = (0.0, 0.0)  # In: inner x/y half extents
     rim_height: float = 0.0  # In: rim height above the floor top
     friction: float = 1.0
+    # > 0: its contacts also resist turning about their normal (condim 4) with this torsional friction (m),
+    # a contact patch's grip: the jaw holds a pan level by its handle
+    torsional_friction: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,16 +214,17 @@ OBJECTS.update({
             base_offset=0.045, top_height=0.045, footprint_radius=0.036, grasp_height=0.015,
         ),
         ObjectCategory(  # 8-inch pan, 18 cm across, its handle a 3 x 3 cm bar along +x (towards the
-            # agentview camera at LIBERO's yaw 0) up to the rim's top, gripped across 3 cm from the rim,
-            # 12 cm from the centre. The mass is split evenly over the parts (sim/scene.py), the cooking
-            # surface (visual) included: a third in the handle. A light pan (0.25 kg): the jaw's grip on
-            # the handle must hold it level, 7.5 cm from its centre of mass.
+            # agentview camera at LIBERO's yaw 0) up to the rim's top, gripped across 2 cm from the rim,
+            # 11 cm from the centre. The mass is split evenly over the parts (sim/scene.py), the cooking
+            # surface (visual) included: a third in the handle. A light pan (0.25 kg) whose contacts have
+            # torsional friction: the jaw's grip on the handle must hold it level, 6.5 cm from its centre
+            # of mass (without, the first runs found it tipping 50 degrees in the jaw and flipping over).
             "chefmate_8_frypan",
             (Part("prism", (0.075, 0.09, 0.02, 16), rgba=DARK),
              Part("prism", (0.07, 0.07, 0.001, 16), (0.0, 0.0, 0.02), (0.3, 0.3, 0.32, 1.0), collide=False),
              Part("box", (0.05, 0.015, 0.015), (0.135, 0.0, 0.005), rgba=DARK)),
             mass=0.25, base_offset=0.02, top_height=0.02, footprint_radius=0.092, grasp_height=0.005,
-            grasp_point=(0.12, 0.0), footprint_extra=((0.135, 0.0, 0.055),),
+            grasp_point=(0.11, 0.0), footprint_extra=((0.135, 0.0, 0.055),), torsional_friction=0.05,
         ),
         ObjectCategory(  # a book standing on its bottom edge: 10 cm wide, 3 cm thick, 14 cm tall,
             # gripped near its top across its thickness (sim/expert.py: long_grasp)
