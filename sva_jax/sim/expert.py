@@ -160,20 +160,22 @@ def _pick_at_point(scene, task: Task, obj: str, target: str) -> list[Phase]:
     """Pick ``obj`` at its category's off-centre ``grasp_point`` (a pan's handle: the jaw across it, at
     the object's yaw) and put it On ``target``: carried at that yaw to where the grasp point lies with
     the object's centre over the target's (its yaw as planned), then lowered servoing the held object's
-    own centre (it may hang tilted in the jaw) and released there."""
+    own centre (it may hang tilted in the jaw) and released there. It is lifted straight up to the
+    carrying height first: a wide object swung up and across meets a high target's side (the shelf's top)."""
     o, t = scene.entities[obj], scene.entities[target]
     oc, tc = categories.OBJECTS[o.category], categories.lookup(t.category)
     g, point = oc.grasp_height, oc.grasp_point
     release, above = _on_heights(oc, tc)
     yaw = _yaw_of(task, obj)
     jaw, (px, py) = _fold(yaw), _rot(yaw, *point)
+    high = max(above, g + 0.14)  # above the target's site; the object's origin starts base_offset above the table
     pick = dict(align_yaw=True, long_grasp=True, turn=0.0, yaw=jaw, grasp=point)  # the jaw along the body's y
     return [
         Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
         Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
         Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
-        Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.3, tol=0.015, yaw=jaw, grasp=point),
-        Phase(t.site, (px, py, max(above, g + 0.14)), CLOSE, speed=0.4, tol=0.012, yaw=jaw),
+        Phase(o.site, (0.0, 0.0, max(g + 0.14, high - oc.base_offset)), CLOSE, speed=0.3, tol=0.015, yaw=jaw, grasp=point),
+        Phase(t.site, (px, py, high), CLOSE, speed=0.4, tol=0.012, yaw=jaw),
         Phase(t.site, (0.0, 0.0, release), CLOSE, speed=0.25, tol=0.006, min_steps=6, yaw=jaw, held=o.site),
         Phase(t.site, (0.0, 0.0, release), OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=jaw, held=o.site),
         Phase(t.site, (px, py, release + 0.12), OPEN, speed=0.6, tol=0.02, yaw=jaw),
