@@ -506,8 +506,8 @@ PAN_FILES = ("KITCHEN_SCENE3_put_the_frying_pan_on_the_stove.bddl", "KITCHEN_SCE
 
 def test_frying_pan_is_gripped_by_its_handle():
     """The pan's handle: its bounding circle counts in the overlap checks (turned with the pan), the jaw spans
-    the handle's 3 cm at the category's grasp point, and the plan carries the pan by it at its yaw and lowers
-    it servoing the pan's own centre."""
+    the handle's 3 cm at the category's grasp point, the handle's contacts have torsional friction, and the
+    plan carries the pan by it at its yaw and lowers it servoing the pan's own centre."""
     from sva_jax.sim import expert as expert_lib
     from sva_jax.suite.task import Entity, Region, footprint_gap
 
@@ -524,6 +524,9 @@ def test_frying_pan_is_gripped_by_its_handle():
     assert all(cov[f] == "ok" for f in PAN_FILES), [cov[f] for f in PAN_FILES]
     t = bddl.to_task(bddl.parse(_bundled("libero90", PAN_FILES[0])))
     sc = scene_lib.build_scene([t])
+    condim = {k: int(sc.mj_model.geom_condim[mujoco.mj_name2id(sc.mj_model, mujoco.mjtObj.mjOBJ_GEOM, f"chefmate_8_frypan_1_geom{k}")])
+              for k in range(len(pan.parts))}
+    assert categories.grasp_parts(pan) == (2,) and condim == {0: 3, 1: 3, 2: 4}  # torsional friction on the handle only
     phases, site = expert_lib.phases_for(sc, t), sc.entities["chefmate_8_frypan_1"].site
     assert all(p.grasp == pan.grasp_point and p.long_grasp and p.turn == 0.0 and p.anchor == site for p in phases[:3])
     assert phases[5].held == site and phases[5].anchor == sc.entities["flat_stove_1"].site  # lowered by its centre

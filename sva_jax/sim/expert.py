@@ -89,9 +89,7 @@ def grasp_span(category: categories.ObjectCategory) -> float:
     jaw (a standing book) is gripped across its short side (:func:`long_grasp`), anything else across
     its widest horizontal extent (the expert turns the jaw only to a box's frame)."""
     if category.grasp_point != (0.0, 0.0):
-        x, y = category.grasp_point
-        return max((2 * p.size[1] for p in category.parts if p.kind == "box" and p.collide
-                    and abs(x - p.pos[0]) <= p.size[0] and abs(y - p.pos[1]) <= p.size[1]), default=math.inf)
+        return max((2 * category.parts[k].size[1] for k in categories.grasp_parts(category)), default=math.inf)
     hx, hy = categories.half_extents(category)
     return 2 * min(hx, hy) if long_grasp(category) else 2 * max(hx, hy)
 

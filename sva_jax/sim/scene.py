@@ -373,8 +373,8 @@ def build_scene(tasks: Sequence[Task], physics: PhysicsConfig = PhysicsConfig(),
             geoms = [_add_part(spec, body, part, f"{e.name}_geom{k}", OBJECT, cat.friction) for k, part in enumerate(cat.parts)]
             for g in geoms:  # the category's mass, split evenly over its parts
                 g.mass = cat.mass / len(geoms)
-                if cat.torsional_friction > 0.0:
-                    g.condim, g.friction = 4, [cat.friction, cat.torsional_friction, 0.0001]
+            for k in categories.grasp_parts(cat) if cat.torsional_friction > 0.0 else ():
+                geoms[k].condim, geoms[k].friction = 4, [cat.friction, cat.torsional_friction, 0.0001]
 
     _add_goal_pairs(spec, tasks)
     if embodiment == "panda":

@@ -53,8 +53,9 @@ class ObjectCategory:
     inner_half: tuple[float, float] = (0.0, 0.0)  # In: inner x/y half extents
     rim_height: float = 0.0  # In: rim height above the floor top
     friction: float = 1.0
-    # > 0: its contacts also resist turning about their normal (condim 4) with this torsional friction (m),
-    # a contact patch's grip: the jaw holds a pan level by its handle
+    # > 0: the contacts of the parts it is gripped by (grasp_parts) also resist turning about their
+    # normal (condim 4) with this torsional friction (m), a contact patch's grip: the jaw holds a pan
+    # level by its handle
     torsional_friction: float = 0.0
 
 
@@ -216,8 +217,8 @@ OBJECTS.update({
         ObjectCategory(  # 8-inch pan, 18 cm across, its handle a 3 x 3 cm bar along +x (towards the
             # agentview camera at LIBERO's yaw 0) up to the rim's top, gripped across 2 cm from the rim,
             # 11 cm from the centre. The mass is split evenly over the parts (sim/scene.py), the cooking
-            # surface (visual) included: a third in the handle. A light pan (0.25 kg) whose contacts have
-            # torsional friction: the jaw's grip on the handle must hold it level, 6.5 cm from its centre
+            # surface (visual) included: a third in the handle. A light pan (0.25 kg) whose handle's contacts
+            # have torsional friction: the jaw's grip on the handle must hold it level, 6.5 cm from its centre
             # of mass (without, the first runs found it tipping 50 degrees in the jaw and flipping over).
             "chefmate_8_frypan",
             (Part("prism", (0.075, 0.09, 0.02, 16), rgba=DARK),
@@ -444,6 +445,16 @@ for _side, (_cx, _cy, _ix, _iy) in CADDY_COMPARTMENTS.items():
 # (at the box centre, on the table top) has no geoms, nothing collides with it.
 TABLE_AREA = "table_area"
 FIXTURES[TABLE_AREA] = FixtureCategory(TABLE_AREA, (), footprint_radius=0.0, support=True, area=True)
+
+
+def grasp_parts(category: ObjectCategory) -> tuple[int, ...]:
+    """Indices of the colliding boxes of ``category`` that hold its off-centre ``grasp_point`` (a pan's
+    handle); () for a centred grasp."""
+    if category.grasp_point == (0.0, 0.0):
+        return ()
+    x, y = category.grasp_point
+    return tuple(k for k, p in enumerate(category.parts) if p.kind == "box" and p.collide
+                 and abs(x - p.pos[0]) <= p.size[0] and abs(y - p.pos[1]) <= p.size[1])
 
 
 def footprint_circles(category: ObjectCategory | FixtureCategory) -> tuple[tuple[float, float, float], ...]:
