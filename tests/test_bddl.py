@@ -2,6 +2,7 @@
 
 import dataclasses
 import os
+import re
 import types
 
 import jax
@@ -11,7 +12,7 @@ import pytest
 
 from sva_jax.sim import scene as scene_lib
 from sva_jax.suite import Atom, bddl, categories, get_suite, libero, scenes
-from sva_jax.suite.task import validate
+from sva_jax.suite.task import TaskSpecError, validate
 
 STOVE_MOKA = "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it.bddl"
 CABINET = "KITCHEN_SCENE10_close_the_top_drawer_of_the_cabinet_and_put_the_black_bowl_on_top_of_it.bddl"
@@ -23,8 +24,8 @@ def _bundled(suite: str, name: str) -> str:
     return path
 
 
-def _variant(tmp_path, old: str, new: str, name: str = STOVE_MOKA) -> str:
-    text = open(_bundled("libero10", name)).read()
+def _variant(tmp_path, old: str, new: str, name: str = STOVE_MOKA, suite: str = "libero10") -> str:
+    text = open(_bundled(suite, name)).read()
     assert old in text
     path = tmp_path / name
     path.write_text(text.replace(old, new))
@@ -124,19 +125,12 @@ def test_unbalanced_parenthesis(tmp_path):
         bddl.parse(_variant(tmp_path, "(:obj_of_interest", "((:obj_of_interest"))
 
 
-@pytest.mark.parametrize(
-    "suite, name, field, reason",
-    [
-        ("libero90", "KITCHEN_SCENE7_put_the_white_bowl_on_the_plate.bddl", ":init",
-         "(On white_bowl_1 microwave_1_top_side): only placements on the table"),
-    ],
-)
-def test_unsupported_file_names_reason(suite, name, field, reason):
-    with pytest.raises(bddl.UnsupportedTask) as info:
-        bddl.to_task(bddl.parse(_bundled(suite, name)))
-    assert isinstance(info.value, ValueError)
-    assert info.value.file == name and info.value.field == field
-    assert reason in info.value.reason, info.value.reason
+@pytest.mark.parametrize("suite", ["libero10", "libero90"])
+def test_every_bundled_file_is_expressible(suite):
+    """Every LIBERO-10 / LIBERO-90 file converts to a Task; what the suites still leave out is an expert
+    limit with its reason (``libero.expert_limit``), never a file the reader cannot express."""
+    for path in libero.files(suite):
+        bddl.to_task(bddl.parse(path))
 
 
 BASKET_PAIR = "LIVING_ROOM_SCENE2_put_both_the_cream_cheese_box_and_the_butter_in_the_basket.bddl"
@@ -179,6 +173,70 @@ def test_unsupported_in_a_well_formed_variant(tmp_path):
                     "(On moka_pot_1 kitchen_table_moka_pot_init_region) (In moka_pot_1 chefmate_8_frypan_1)")
     with pytest.raises(bddl.UnsupportedTask, match=r"\(:init\) \(In moka_pot_1 chefmate_8_frypan_1\)"):
         bddl.to_task(bddl.parse(path))
+
+
+MICROWAVE_TOP = "KITCHEN_SCENE7_put_the_white_bowl_on_the_plate.bddl"
+
+
+def test_bowl_starts_on_the_microwave_top():
+    """(On white_bowl_1 microwave_1_top_side) in :init: the bowl stands on the microwave's roof, x / y in a
+    square about its centre, its start height from the support (the env's and the checker's), paired with
+    the roof only, and it stays there (MuJoCo C, 1 s)."""
+    from sva_jax.sim import env as env_lib
+    from sva_jax.suite import check, task as task_lib
+
+    t = bddl.to_task(bddl.parse(_bundled("libero90", MICROWAVE_TOP)))
+    bowl, mw, plate = t.entity("white_bowl_1"), t.entity("microwave_1"), t.entity("plate_1")
+    assert bowl.support == "microwave_1" and plate.support is None
+    microwave = categories.FIXTURES["microwave"]
+    half = bddl.SUPPORT_START_HALF * microwave.support_radius
+    np.testing.assert_allclose(bowl.region.center, mw.region.center, atol=1e-9)
+    np.testing.assert_allclose([bowl.region.x[1] - bowl.region.x[0], bowl.region.y[1] - bowl.region.y[0]], [2 * half] * 2)
+    assert task_lib.support_height(t, bowl) == microwave.top_height and task_lib.support_height(t, plate) == 0.0
+    sc = scene_lib.build_scene([t])
+    m = sc.mj_model
+    geom = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+    pairs = {frozenset(p) for p in zip(m.pair_geom1, m.pair_geom2)}
+    roof = [k for k, p in enumerate(microwave.parts) if p.pos[2] + p.size[2] == pytest.approx(microwave.top_height)]
+    assert pairs == {frozenset((geom("white_bowl_1_geom0"), geom(f"microwave_1_geom{k}"))) for k in roof} | {
+        frozenset((geom("white_bowl_1_geom0"), geom("plate_1_geom0")))}
+    env = env_lib.TabletopEnv([t], env_lib.EnvConfig(render=False))
+    ta = env.task_arrays_list[0]
+    i = env.object_names.index("white_bowl_1")
+    np.testing.assert_allclose(ta.support_z, [microwave.top_height if n == "white_bowl_1" else 0.0 for n in env.object_names])
+    z = scene_lib.TABLE_Z + microwave.top_height + categories.OBJECTS["white_bowl"].base_offset
+    adr = sc.entities["white_bowl_1"].qpos_adr
+    for q in (np.asarray(env.initial_qpos(jax.random.PRNGKey(3), ta)), check.sample_qpos(sc, t, np.random.default_rng(3))):
+        assert q[adr + 2] == pytest.approx(z, abs=1e-6)
+        assert ta.region_lo[i, 0] <= q[adr] <= ta.region_hi[i, 0] and ta.region_lo[i, 1] <= q[adr + 1] <= ta.region_hi[i, 1]
+    d = mujoco.MjData(m)
+    d.qpos[:] = q
+    for _ in range(200):
+        mujoco.mj_step(m, d)
+    np.testing.assert_allclose(d.qpos[adr : adr + 3], q[adr : adr + 3], atol=2e-3)
+
+
+@pytest.mark.parametrize("old, new, reason", [
+    ("(On white_bowl_1 microwave_1_top_side)", "(On white_bowl_1 microwave_1_heating_region)",
+     "(On white_bowl_1 microwave_1_heating_region): an object starts on the table or a fixture's top, "
+     "microwave_1_heating_region is a container of microwave_1"),
+    ("(On white_bowl_1 microwave_1_top_side)", "(On white_bowl_1 microwave_1_top_side) (On plate_1 microwave_1_top_side)",
+     "(On plate_1 kitchen_table_plate_init_region): plate_1 is placed twice"),
+])
+def test_start_on_a_fixture_refusals(tmp_path, old, new, reason):
+    path = _variant(tmp_path, old, new, name=MICROWAVE_TOP, suite="libero90")
+    with pytest.raises(bddl.UnsupportedTask) as info:
+        bddl.to_task(bddl.parse(path))
+    assert info.value.field == ":init" and info.value.reason == reason
+
+
+def test_start_support_must_be_a_fixture_top():
+    t = bddl.to_task(bddl.parse(_bundled("libero90", MICROWAVE_TOP)))
+    for support, fragment in (("plate_1", "'plate_1' is not a fixture of the task"), ("nothing", "'nothing' is not a fixture")):
+        objects = tuple(dataclasses.replace(e, support=support) if e.name == "white_bowl_1" else e for e in t.objects)
+        field = f"objects[{[e.name for e in t.objects].index('white_bowl_1')}].support"
+        with pytest.raises(TaskSpecError, match=rf"field '{re.escape(field)}': {fragment}"):
+            dataclasses.replace(t, objects=objects)
 
 
 RIGHT_OF_PLATE = "LIVING_ROOM_SCENE6_put_the_chocolate_pudding_to_the_right_of_the_plate.bddl"
@@ -501,24 +559,66 @@ def test_standing_book_is_gripped_across_its_thickness():
     assert 2 * max(categories.half_extents(book)) > expert_lib.MAX_GRASP_SPAN
     assert expert_lib.long_grasp(book) and expert_lib.grasp_span(book) == pytest.approx(0.03)
     assert not expert_lib.long_grasp(categories.OBJECTS["butter"])  # a box that fits keeps its old grasp
-    assert expert_lib.grasp_span(categories.OBJECTS["chefmate_8_frypan"]) > expert_lib.MAX_GRASP_SPAN
     t = bddl.to_task(bddl.parse(_bundled("libero90", "STUDY_SCENE4_pick_up_the_book_on_the_left_and_place_it_on_top_of_the_shelf.bddl")))
     assert libero.expert_limit(t) is None
     phases = expert_lib.phases_for(scene_lib.build_scene([t]), t)
     assert all(p.long_grasp and p.align_yaw for p in phases[:3]) and not phases[3].long_grasp
 
 
-def test_expert_limit_reason_in_coverage():
+PAN_FILES = ("KITCHEN_SCENE3_put_the_frying_pan_on_the_stove.bddl", "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_frying_pan_on_it.bddl",
+             "KITCHEN_SCENE9_put_the_frying_pan_on_top_of_the_cabinet.bddl",
+             "KITCHEN_SCENE9_turn_on_the_stove_and_put_the_frying_pan_on_it.bddl")
+
+
+def test_frying_pan_is_gripped_by_its_handle():
+    """The pan's handle: its bounding circle counts in the overlap checks (turned with the pan), the jaw spans
+    the handle's 3 cm at the category's grasp point, the handle's contacts have torsional friction, and the
+    plan carries the pan by it at its yaw and lowers it servoing the pan's own centre."""
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.suite.task import Entity, Region, footprint_gap
+
+    pan = categories.OBJECTS["chefmate_8_frypan"]
+    assert expert_lib.grasp_span(pan) == pytest.approx(0.03) and pan.grasp_point != (0.0, 0.0)
+    at = lambda name, cat, x, yaw=0.0: Entity(name, cat, Region((x, x), (0.0, 0.0), (yaw, yaw)))
+    hx, hy, hr = pan.footprint_extra[0]
+    x = hx + hr + categories.OBJECTS["cube"].footprint_radius - 0.005  # a cube 5 mm into the handle's circle
+    assert x > pan.footprint_radius + categories.OBJECTS["cube"].footprint_radius  # (clear of the disc's)
+    for yaw, sign in ((0.0, 1.0), (np.pi, -1.0)):
+        assert footprint_gap(at("pan", pan.name, 0.0, yaw), at("cube", "cube", sign * x)) == pytest.approx(-0.005)
+        assert footprint_gap(at("pan", pan.name, 0.0, yaw), at("cube", "cube", -sign * x)) > 0.0
     cov = libero.coverage("libero90")
-    reason = cov["KITCHEN_SCENE3_put_the_frying_pan_on_the_stove.bddl"]
-    assert reason.startswith("(expert) chefmate_8_frypan_1") and "wide" in reason
+    assert all(cov[f] == "ok" for f in PAN_FILES), [cov[f] for f in PAN_FILES]
+    t = bddl.to_task(bddl.parse(_bundled("libero90", PAN_FILES[0])))
+    sc = scene_lib.build_scene([t])
+    condim = {k: int(sc.mj_model.geom_condim[mujoco.mj_name2id(sc.mj_model, mujoco.mjtObj.mjOBJ_GEOM, f"chefmate_8_frypan_1_geom{k}")])
+              for k in range(len(pan.parts))}
+    assert categories.grasp_parts(pan) == (2,) and condim == {0: 3, 1: 3, 2: 4}  # torsional friction on the handle only
+    phases, site = expert_lib.phases_for(sc, t), sc.entities["chefmate_8_frypan_1"].site
+    assert all(p.grasp == pan.grasp_point and p.long_grasp and p.turn == 0.0 and p.anchor == site for p in phases[:3])
+    assert phases[5].held == site and phases[5].anchor == sc.entities["flat_stove_1"].site  # lowered by its centre
+    plan = expert_lib.make_plan(sc, t)
+    np.testing.assert_allclose(plan.grasp[:3], [pan.grasp_point] * 3)
+    assert not plan.grasp[8:].any()  # padding
+
+
+def test_expert_limit_reason_in_coverage(monkeypatch):
+    # a pan gripped at its centre is too wide for the jaw
+    pan = categories.OBJECTS["chefmate_8_frypan"]
+    monkeypatch.setitem(categories.OBJECTS, pan.name, dataclasses.replace(pan, grasp_point=(0.0, 0.0)))
+    t = bddl.to_task(bddl.parse(_bundled("libero90", PAN_FILES[0])))
+    reason = libero.expert_limit(t)
+    assert reason.startswith("chefmate_8_frypan_1: 18 cm wide") and "centred top-down grasp" in reason
+    monkeypatch.undo()
+    cov = libero.coverage("libero90")
     # the caddy's compartments are modelled (see the caddy test), the expert's carry into them is not yet reliable
     reason = cov["STUDY_SCENE2_pick_up_the_book_and_place_it_in_the_left_compartment_of_the_caddy.bddl"]
     assert reason.startswith("(expert) desk_caddy_1_left_contain_region") and "compartment" in reason
     assert cov["STUDY_SCENE1_pick_up_the_yellow_and_white_mug_and_place_it_to_the_right_of_the_caddy.bddl"] == "ok"
-    # the shelf's layers are modelled: what keeps the pan out of them is the pan's grasp
-    reason = cov["KITCHEN_SCENE9_put_the_frying_pan_under_the_cabinet_shelf.bddl"]
-    assert reason.startswith("(expert) chefmate_8_frypan_1") and "wide" in reason
+    # the pan by its handle onto a support is in; into a shelf layer through the front it is not yet
+    assert cov["KITCHEN_SCENE9_put_the_frying_pan_on_top_of_the_cabinet.bddl"] == "ok"
+    for layer in ("under", "on"):
+        reason = cov[f"KITCHEN_SCENE9_put_the_frying_pan_{layer}_the_cabinet_shelf.bddl"]
+        assert reason.startswith("(expert) chefmate_8_frypan_1") and "open front" in reason, reason
     # the wine rack's socket is modelled (see the carry test), the bottle's carry into it not yet in MJX
     reason = cov["KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl"]
     assert reason.startswith("(expert) wine_bottle_1") and "MJX" in reason

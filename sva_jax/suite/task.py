@@ -55,6 +55,9 @@ class Entity:
     # Initial articulation value for fixtures with a joint (e.g. drawer opening in metres,
     # knob angle in radians); None = the category's default (closed / off).
     joint_init: float | None = None
+    # The fixture whose top an object starts on (the microwave's roof), None = the table. Its
+    # ``region`` is then where it stands on that top (table coordinates, x / y).
+    support: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,11 +105,42 @@ def placements(goal: tuple[Atom, ...] | list[Atom]) -> dict[str, list[Atom]]:
     return out
 
 
+def support_height(task: Task, entity: Entity) -> float:
+    """Height above the table top of the surface ``entity`` starts on: its support fixture's top, 0 on the table."""
+    if entity.support is None:
+        return 0.0
+    return categories.FIXTURES[task.entity(entity.support).category].top_height
+
+
 def region_distance(a: Entity, b: Entity) -> float:
     """Closest distance between two entities' placement regions (0 where they overlap)."""
-    dx = max(0.0, max(a.region.x[0], b.region.x[0]) - min(a.region.x[1], b.region.x[1]))
-    dy = max(0.0, max(a.region.y[0], b.region.y[0]) - min(a.region.y[1], b.region.y[1]))
+    return _box_distance(a.region, b.region)
+
+
+def _box_distance(a: Region, b: Region) -> float:
+    dx = max(0.0, max(a.x[0], b.x[0]) - min(a.x[1], b.x[1]))
+    dy = max(0.0, max(a.y[0], b.y[0]) - min(a.y[1], b.y[1]))
     return math.hypot(dx, dy)
+
+
+def _circles(e: Entity) -> list[tuple[Region, float]]:
+    """An entity's bounding circles as (region of their centres, radius): an off-centre circle turned by
+    the entity's yaw where that is fixed, else taken about the origin with its reach added."""
+    out = []
+    yaw = e.region.yaw[0]
+    for x, y, r in categories.footprint_circles(categories.lookup(e.category)):
+        if (x, y) == (0.0, 0.0) or e.region.yaw[1] != yaw:
+            out.append((e.region, r + math.hypot(x, y)))
+            continue
+        dx, dy = math.cos(yaw) * x - math.sin(yaw) * y, math.sin(yaw) * x + math.cos(yaw) * y
+        out.append((Region((e.region.x[0] + dx, e.region.x[1] + dx), (e.region.y[0] + dy, e.region.y[1] + dy)), r))
+    return out
+
+
+def footprint_gap(a: Entity, b: Entity) -> float:
+    """Closest distance between two entities' footprints (their categories' bounding circles) anywhere in
+    their placement regions; < 0 where they may overlap."""
+    return min(_box_distance(ra, rb) - r1 - r2 for ra, r1 in _circles(a) for rb, r2 in _circles(b))
 
 
 def _check_range(task: str, field: str, lo_hi, limit: float | None) -> None:
@@ -161,6 +195,11 @@ def validate(task: Task) -> None:
                     raise TaskSpecError(
                         name, f"{where}.joint_init", f"{e.joint_init} outside the joint range {joint.range}"
                     )
+    for i, e in enumerate(task.objects):
+        _check_support(task, f"objects[{i}].support", e)
+    for i, e in enumerate(task.fixtures):
+        if e.support is not None:
+            raise TaskSpecError(name, f"fixtures[{i}].support", "fixtures stand on the table")
     if not task.goal:
         raise TaskSpecError(name, "goal", "a goal needs at least one predicate")
     for i, atom in enumerate(task.goal):
@@ -176,6 +215,17 @@ def validate(task: Task) -> None:
                 raise TaskSpecError(name, where, f"{arg!r} is not an object or fixture of the task")
         _check_atom_types(task, where, atom)
     _check_overlaps(task)
+
+
+def _check_support(task: Task, where: str, e: Entity) -> None:
+    """An object's initial support is a fixture of the task with a top to stand on (not a drawer or an area)."""
+    if e.support is None:
+        return
+    spec = next((categories.FIXTURES[f.category] for f in task.fixtures if f.name == e.support), None)
+    if spec is None:
+        raise TaskSpecError(task.name, where, f"{e.support!r} is not a fixture of the task")
+    if not spec.support or spec.area or spec.part:
+        raise TaskSpecError(task.name, where, f"{e.support!r} ({spec.name}) has no top to start on")
 
 
 def _check_atom_types(task: Task, where: str, atom: Atom) -> None:
@@ -207,11 +257,11 @@ def _check_overlaps(task: Task) -> None:
                 continue  # an area is a box on the table, not a body: objects may start inside it
             if categories.is_part(a.category) or categories.is_part(b.category):
                 continue  # a drawer lies within its cabinet's footprint
-            ra = categories.lookup(a.category).footprint_radius
-            rb = categories.lookup(b.category).footprint_radius
-            gap = region_distance(a, b)
-            if gap < ra + rb:
+            if a.support == b.name or b.support == a.name:
+                continue  # an object on a fixture's top stands within its footprint
+            gap = footprint_gap(a, b)
+            if gap < 0.0:
                 raise TaskSpecError(
                     task.name, f"{b.name}.region",
-                    f"placement region can overlap {a.name!r} (closest gap {gap:.3f} m < {ra + rb:.3f} m)",
+                    f"placement region can overlap {a.name!r} (bounding circles {-gap:.3f} m too close)",
                 )
