@@ -77,6 +77,10 @@ class ExpertState:
 
 
 ROW_CLEARANCE = 0.05  # extra height above a target that already holds a row-mate
+ENTRY_GAP = 0.015  # a compartment: the held object's bottom stops this far above the rim, to be centred again
+# (at most 20 steps: the first runs found a held book creeping down and tilting in the jaw while the arm
+# stalled within a few mm of a tighter tolerance)
+ENTRY_SPEED = 0.15  # a compartment: the speed limit of the way in from there (drift across the way stays small)
 GRASP_CLEARANCE = 0.01  # the jaw must open this much wider than what it spans
 MAX_GRASP_SPAN = 2 * scene_lib.FINGER_MAX - GRASP_CLEARANCE
 
@@ -133,9 +137,15 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
     hx, hy = categories.half_extents(oc)
     grip = dict(align_yaw=boxy, long_grasp=boxy, turn=0.5 * math.pi if hx >= hy else 0.0, yaw=yaw)
     high = max(above + ROW_CLEARANCE, g + 0.14)
-    # settle: the held object's centre brought over the slot before going down (a compartment is only
-    # 1 cm wider than a book each way; the first runs found books off-centre in the jaw landing on a wall)
-    over = [Phase(t.site, (dx, dy, high), CLOSE, speed=0.3, tol=0.003, min_steps=6, yaw=yaw, held=o.site)] if settle else []
+    # settle: the held object's centre brought over the slot before going down, and again with its bottom
+    # ENTRY_GAP above the rim (a compartment is only 1 cm wider than a book each way; the first runs found
+    # books off-centre in the jaw landing on a wall, then books drifting 1.5 cm sideways on the way down)
+    entry = tc.rim_height + oc.base_offset + g + ENTRY_GAP
+    over = [Phase(t.site, (dx, dy, high), CLOSE, speed=0.3, tol=0.003, min_steps=6, yaw=yaw, held=o.site),
+            Phase(t.site, (dx, dy, entry), CLOSE, speed=0.3, tol=0.005, min_steps=6, max_steps=20, yaw=yaw,
+                  held=o.site)] if settle else []
+    if settle:  # into a compartment: down to 1 cm above its floor (In holds there, the walls keep it upright)
+        release = oc.base_offset + g + ENTRY_GAP - 0.005
     return [
         Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **grip),
         Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **grip),
@@ -144,7 +154,8 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
         Phase(t.site, (dx, dy, high), CLOSE, speed=0.8, tol=0.012, yaw=yaw),
         *over,
         # The held object's centre, not the TCP, is brought over the slot (it may sit off-centre in the jaw).
-        Phase(t.site, (dx, dy, release), CLOSE, speed=0.3, tol=0.004, min_steps=6, yaw=yaw, held=o.site),
+        Phase(t.site, (dx, dy, release), CLOSE, speed=ENTRY_SPEED if settle else 0.3, tol=0.004, min_steps=6, yaw=yaw,
+              held=o.site),
         Phase(t.site, (dx, dy, release), OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=yaw),
         Phase(t.site, (dx, dy, release + 0.12), OPEN, speed=0.6, tol=0.02, yaw=yaw),
     ]
@@ -194,6 +205,16 @@ def compartment_slot(task: Task, atom) -> tuple[float, float, float] | None:
     hx, hy = categories.half_extents(categories.OBJECTS[o.category])
     grasp = 0.5 * (o.region.yaw[0] + o.region.yaw[1]) + (0.5 * math.pi if hx >= hy else 0.0)
     return (0.0, 0.0, carry + math.pi * round((grasp - carry) / math.pi))
+
+
+# Compartments the expert does not yet put a book In, by category, and why (measured: BUILD_NOTES.md,
+# desk caddy). The back one is the nearest the robot: 26 cm from its base, where the Panda's elbow is at
+# its limit before the held book's bottom is below the rim.
+UNSOLVED_COMPARTMENTS = {
+    "desk_caddy_back_compartment": "26 cm from the robot's base, the arm's elbow is at its limit before the held "
+                                   "book's bottom is below the rim",
+    "desk_caddy_left_compartment": "the held book tilts in the jaw on the way in and lands on the rim",
+}
 
 
 def _drawer(scene, fixture: str, open_: bool, start: float = 0.0) -> list[Phase]:
