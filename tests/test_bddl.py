@@ -345,7 +345,12 @@ def test_caddy_compartments_hold_a_standing_book_along_them():
     assert phases[4].anchor == sc.entities[back].site and all(p.yaw == slot[2] for p in phases[3:9])
     book_site = sc.entities["black_book_1"].site
     assert phases[5].held == book_site and phases[5].offset == phases[4].offset  # centred over it before going down
-    assert phases[6].held == book_site and phases[6].offset[2] < phases[5].offset[2]
+    # centred again with its bottom ENTRY_GAP above the rim, then in, down to 1 cm above the floor
+    comp = categories.FIXTURES["desk_caddy_back_compartment"]
+    assert phases[6].held == book_site
+    assert phases[6].offset[2] == pytest.approx(comp.rim_height + book.base_offset + book.grasp_height + expert_lib.ENTRY_GAP)
+    assert phases[7].held == book_site and phases[7].speed == expert_lib.ENTRY_SPEED
+    assert phases[7].offset[2] == pytest.approx(book.base_offset + book.grasp_height + 0.01)
 
 
 def _forward_yaw(sc, name, pos, yaw):
@@ -441,9 +446,14 @@ def test_expert_limit_reason_in_coverage():
     cov = libero.coverage("libero90")
     reason = cov["KITCHEN_SCENE3_put_the_frying_pan_on_the_stove.bddl"]
     assert reason.startswith("(expert) chefmate_8_frypan_1") and "wide" in reason
-    # the caddy's compartments are modelled (see the caddy test), the expert's carry into them is not yet reliable
-    reason = cov["STUDY_SCENE2_pick_up_the_book_and_place_it_in_the_left_compartment_of_the_caddy.bddl"]
-    assert reason.startswith("(expert) desk_caddy_1_left_contain_region") and "compartment" in reason
+    # the expert puts the book in the caddy's front and right compartments; the back and left ones are refused
+    # with the reason of expert.UNSOLVED_COMPARTMENTS
+    caddy = "STUDY_SCENE{}_pick_up_the_book_and_place_it_in_the_{}_compartment_of_the_caddy.bddl"
+    for scene in (1, 2, 3):
+        assert cov[caddy.format(scene, "front")] == cov[caddy.format(scene, "right")] == "ok"
+        reason = cov[caddy.format(scene, "left")]
+        assert reason.startswith("(expert) desk_caddy_1_left_contain_region: ") and "tilts" in reason
+    assert "elbow" in cov[caddy.format(2, "back")] and "elbow" in libero.coverage("libero10")[caddy.format(1, "back")]
     assert cov["STUDY_SCENE1_pick_up_the_yellow_and_white_mug_and_place_it_to_the_right_of_the_caddy.bddl"] == "ok"
 
 
@@ -574,3 +584,28 @@ def test_expert_puts_a_bowl_in_the_bottom_drawer_and_closes_it_in_mjx():
     cabinet = np.asarray(data.xpos[env.scene.entities["white_cabinet_1"].body])
     assert float(data.qpos[drawer.qpos_adr]) < 0.03  # shut ...
     assert abs(bowl[0] - cabinet[0]) < 0.1 and abs(bowl[1] - cabinet[1]) < 0.12  # ... with the bowl inside the cabinet
+
+
+@pytest.mark.slow
+def test_expert_puts_the_book_in_the_caddys_front_compartment_in_mjx():
+    """A caddy compartment end to end in MJX, one world: the book carried over the front compartment,
+    centred again above its rim, lowered in standing (its face along the compartment) until In holds
+    (one MJX compile; BUILD_NOTES.md: desk caddy has the measured episodes)."""
+    from sva_jax.sim import env as env_lib
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import rollout
+
+    name = "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_front_compartment_of_the_caddy"
+    task = next(t for t in get_suite("libero90") if t.name == name)
+    env = env_lib.TabletopEnv([task], env_lib.EnvConfig(render=False))
+    tb, plans = env.task_batch([0]), expert_lib.plan_batch(env, [0])
+
+    @jax.jit
+    def run(keys, tb, plans):
+        return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=task.max_steps)
+
+    final, _ = run(jax.random.split(jax.random.PRNGKey(0), 1), tb, plans)
+    assert bool(final.success[0]), int(final.step[0])
+    data = jax.tree.map(lambda x: x[0], final.data)
+    book = np.asarray(data.xmat[env.scene.entities["black_book_1"].body]).reshape(3, 3)
+    assert book[2, 2] > np.cos(np.radians(10.0))  # standing, not lying across the rim
