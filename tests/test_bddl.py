@@ -353,6 +353,45 @@ def test_caddy_compartments_hold_a_standing_book_along_them():
     assert phases[7].offset[2] == pytest.approx(book.base_offset + book.grasp_height + 0.01)
 
 
+def test_caddy_compartment_in_needs_the_book_below_the_rim():
+    """A book lying flat across a compartment's wall tops (its centre 1.5 cm above the 8 cm rim:
+    inside the old rim + 2 cm bound) is not In it; one standing on its floor is. The other
+    containers keep their 2 cm above the rim (a bowl stands above a 3 cm tray's rim)."""
+    from sva_jax.sim import predicates
+
+    t = bddl.to_task(bddl.parse(_bundled("libero10", CADDY_BACK)))
+    sc = scene_lib.build_scene([t])
+    goal = predicates.goal_arrays(sc, t)
+    back = sc.entities["desk_caddy_1_back_contain_region"]
+    comp = categories.FIXTURES["desk_caddy_back_compartment"]
+    book = categories.OBJECTS["black_book"]
+    assert goal.params[0, 2] == pytest.approx(comp.rim_height)
+    d = mujoco.MjData(sc.mj_model)
+    mujoco.mj_kinematics(sc.mj_model, d)
+    centre = np.array(d.xpos[back.body])
+    holds = lambda p, quat: bool(predicates.atom_values(goal, _forward_pose(sc, "black_book_1", p, quat))[0])
+    standing = (np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4))  # its face along the compartment (world y)
+    assert holds(centre + [0.0, 0.0, book.base_offset], standing)
+    # flat on its face across the compartment: its 14 cm height along world x over both walls, its
+    # 3 cm thickness upright (body x, y, z -> world y, z, x), resting on the wall tops
+    flat = (0.5, 0.5, 0.5, 0.5)
+    lying = centre + [0.0, 0.0, comp.rim_height + 0.015]
+    assert lying[2] - centre[2] < comp.rim_height + 0.02  # within the old bound
+    assert not holds(lying, flat)
+    for c in ("basket", "wooden_tray"):
+        assert categories.OBJECTS[c].rim_slack == pytest.approx(0.02)
+
+
+def _forward_pose(sc, name, pos, quat):
+    """The predicates' fields with object ``name`` at ``pos`` with orientation ``quat`` (w, x, y, z)."""
+    d = mujoco.MjData(sc.mj_model)
+    d.qpos[:] = sc.home_qpos
+    adr = sc.entities[name].qpos_adr
+    d.qpos[adr : adr + 7] = (*pos, *quat)
+    mujoco.mj_forward(sc.mj_model, d)
+    return types.SimpleNamespace(**{k: jax.numpy.asarray(getattr(d, k)) for k in ("xpos", "xmat", "qpos", "qvel")})
+
+
 def _forward_yaw(sc, name, pos, yaw):
     """The predicates' fields with object ``name`` at ``pos`` turned by ``yaw`` (the rest parked)."""
     d = mujoco.MjData(sc.mj_model)

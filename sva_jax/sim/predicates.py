@@ -57,7 +57,7 @@ def goal_arrays(scene, task: Task) -> GoalArrays:
             elif atom.predicate == "On":
                 params = [b_cat.support_radius, b_cat.top_height, a_cat.base_offset, 0.0]
             else:
-                params = [b_cat.inner_half[0], b_cat.inner_half[1], b_cat.rim_height, 0.0]
+                params = [b_cat.inner_half[0], b_cat.inner_half[1], b_cat.rim_height + b_cat.rim_slack, 0.0]
                 if categories.is_part(b.category) and b.moving_body >= 0:  # a drawer: In its moving box
                     b_body = b.moving_body
         else:
@@ -90,9 +90,10 @@ def atom_values(goal: GoalArrays, data) -> Array:
         horiz = jnp.linalg.norm(pa[:2] - pb[:2])
         gap = (pa[2] - p[2]) - (pb[2] + p[1])
         on = (horiz <= p[0]) & (gap >= ON_Z_TOLERANCE[0]) & (gap <= ON_Z_TOLERANCE[1]) & settled
-        # In: inside the container's inner box, expressed in the container's frame (a drawer's: its moving body).
+        # In: inside the container's inner box, expressed in the container's frame (a drawer's: its moving body),
+        # the centre at most the category's rim_slack above its rim (p[2]).
         local = rb.T @ (pa - pb)
-        inside = (jnp.abs(local[0]) <= p[0]) & (jnp.abs(local[1]) <= p[1]) & (local[2] > 0.0) & (local[2] <= p[2] + 0.02)
+        inside = (jnp.abs(local[0]) <= p[0]) & (jnp.abs(local[1]) <= p[1]) & (local[2] > 0.0) & (local[2] <= p[2])
         # On an area: inside its box (its frame), bottom resting on the table top (the area's origin).
         area_gap = local[2] - p[2]
         on_area = ((jnp.abs(local[0]) <= p[0]) & (jnp.abs(local[1]) <= p[1]) & (area_gap >= ON_Z_TOLERANCE[0])

@@ -46,6 +46,7 @@ class ObjectCategory:
     container: bool = False  # something can be put In it
     inner_half: tuple[float, float] = (0.0, 0.0)  # In: inner x/y half extents
     rim_height: float = 0.0  # In: rim height above the floor top
+    rim_slack: float = 0.02  # In: how far above the rim the object's centre may be (see FixtureCategory)
     friction: float = 1.0
 
 
@@ -82,6 +83,10 @@ class FixtureCategory:
     container: bool = False
     inner_half: tuple[float, float] = (0.0, 0.0)
     rim_height: float = 0.0
+    # In: how far above the rim the object's centre may be (a bowl in a 3 cm tray stands above its
+    # rim). A caddy's compartment: none, the centre below its rim (a book lying flat across the wall
+    # tops has its centre 1.5 cm above them; a standing one 1 cm below).
+    rim_slack: float = 0.02
     # A goal area (LIBERO's table regions, "to the right of the plate"): no geoms and no footprint;
     # On holds inside the box of the task entity's region, at rest on the table (see TABLE_AREA).
     area: bool = False
@@ -420,7 +425,7 @@ for _side, (_cx, _cy, _ix, _iy) in CADDY_COMPARTMENTS.items():
             ((_ix + 0.005, 0.0025, 0.5 * CADDY_RIM + 0.004), (0.0, -_iy - 0.0025, _wz)),
         )),
         footprint_radius=0.0, part=True, part_pos=(_cx, _cy, _CADDY_FLOOR), container=True,
-        inner_half=(_ix, _iy), rim_height=CADDY_RIM,
+        inner_half=(_ix, _iy), rim_height=CADDY_RIM, rim_slack=0.0,
     )
 
 # The category of goal areas on the table: an entity of it is a region box of the task, its body
