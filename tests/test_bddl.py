@@ -336,13 +336,20 @@ def test_caddy_compartments_hold_a_standing_book_along_them():
     assert not holds(centre["front"] + up, 0.5 * np.pi)  # in another compartment
     assert not holds(centre["back"] + up + [0.0, 0.0, 0.1], 0.5 * np.pi)  # above it
     slot = expert_lib.compartment_slot(t, t.goal[0])
-    # the back compartment runs along world y: the book's long side across the gripper's yaw, so yaw 0
-    # (not pi: LIBERO's book starts at -90..-45 degrees, gripped at 0..45)
-    assert slot == (0.0, 0.0, pytest.approx(0.0, abs=1e-9))
+    # the back compartment runs along world y: the book's long side along the gripper's yaw (its x
+    # axis), the jaw closing across the book's 3 cm thickness, so yaw -pi/2 (not pi/2: LIBERO's book
+    # starts at -90..-45 degrees, gripped at the same yaw)
+    assert slot == (0.0, 0.0, pytest.approx(-0.5 * np.pi))
     left = Atom("In", ("black_book_1", "desk_caddy_1_left_contain_region"))
-    assert expert_lib.compartment_slot(t, left)[2] == pytest.approx(0.5 * np.pi)  # along x: a quarter turn
+    assert expert_lib.compartment_slot(t, left)[2] == pytest.approx(0.0, abs=1e-9)  # along x: a quarter turn
     phases = expert_lib.phases_for(sc, t)
     assert phases[4].anchor == sc.entities[back].site and all(p.yaw == slot[2] for p in phases[3:9])
+    # into a compartment the jaw closes across the book's thickness (turn 0: its short side is body y);
+    # LIBERO's 10 cm book does not fit the 8 cm jaw the other way
+    assert all(p.long_grasp and p.turn == 0.0 for p in phases[:3])
+    # ... nearest the book's own start yaw (the middle of -90..-45 degrees), carried at CARRY_SPEED
+    assert all(p.yaw == pytest.approx(-0.375 * np.pi) for p in phases[:3])
+    assert phases[4].speed == expert_lib.CARRY_SPEED
     book_site = sc.entities["black_book_1"].site
     assert phases[5].held == book_site and phases[5].offset == phases[4].offset  # centred over it before going down
     # centred again with its bottom ENTRY_GAP above the rim, then in, down to 1 cm above the floor
@@ -485,14 +492,15 @@ def test_expert_limit_reason_in_coverage():
     cov = libero.coverage("libero90")
     reason = cov["KITCHEN_SCENE3_put_the_frying_pan_on_the_stove.bddl"]
     assert reason.startswith("(expert) chefmate_8_frypan_1") and "wide" in reason
-    # the expert puts the book in the caddy's front and right compartments; the back and left ones are refused
+    # the expert puts the book in the caddy's front, left and right compartments; the back one is refused
     # with the reason of expert.UNSOLVED_COMPARTMENTS
     caddy = "STUDY_SCENE{}_pick_up_the_book_and_place_it_in_the_{}_compartment_of_the_caddy.bddl"
     for scene in (1, 2, 3):
-        assert cov[caddy.format(scene, "front")] == cov[caddy.format(scene, "right")] == "ok"
-        reason = cov[caddy.format(scene, "left")]
-        assert reason.startswith("(expert) desk_caddy_1_left_contain_region: ") and "tilts" in reason
-    assert "elbow" in cov[caddy.format(2, "back")] and "elbow" in libero.coverage("libero10")[caddy.format(1, "back")]
+        assert cov[caddy.format(scene, "front")] == cov[caddy.format(scene, "left")] == "ok"
+        assert cov[caddy.format(scene, "right")] == "ok"
+    reason = cov[caddy.format(2, "back")]
+    assert reason.startswith("(expert) desk_caddy_1_back_contain_region: ") and "elbow" in reason
+    assert "elbow" in libero.coverage("libero10")[caddy.format(1, "back")]
     assert cov["STUDY_SCENE1_pick_up_the_yellow_and_white_mug_and_place_it_to_the_right_of_the_caddy.bddl"] == "ok"
 
 
@@ -625,6 +633,9 @@ def test_expert_puts_a_bowl_in_the_bottom_drawer_and_closes_it_in_mjx():
     assert abs(bowl[0] - cabinet[0]) < 0.1 and abs(bowl[1] - cabinet[1]) < 0.12  # ... with the bowl inside the cabinet
 
 
+CADDY_STEPS = 120
+
+
 @pytest.mark.slow
 def test_expert_puts_the_book_in_the_caddys_front_compartment_in_mjx():
     """A caddy compartment end to end in MJX, one world: the book carried over the front compartment,
@@ -641,10 +652,13 @@ def test_expert_puts_the_book_in_the_caddys_front_compartment_in_mjx():
 
     @jax.jit
     def run(keys, tb, plans):
-        return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=task.max_steps)
+        # In holds after 70-85 steps (BUILD_NOTES.md: desk caddy); a failure stops at 120, not at 400
+        return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=CADDY_STEPS)
 
     final, _ = run(jax.random.split(jax.random.PRNGKey(0), 1), tb, plans)
     assert bool(final.success[0]), int(final.step[0])
     data = jax.tree.map(lambda x: x[0], final.data)
     book = np.asarray(data.xmat[env.scene.entities["black_book_1"].body]).reshape(3, 3)
     assert book[2, 2] > np.cos(np.radians(10.0))  # standing, not lying across the rim
+    # still held, the jaw closed on the book's 3 cm thickness (not wedged open on its 10 cm width)
+    assert np.asarray(data.qpos[env.scene.finger_qpos_adr]).max() < 0.025

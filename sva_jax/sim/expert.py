@@ -80,6 +80,7 @@ ROW_CLEARANCE = 0.05  # extra height above a target that already holds a row-mat
 ENTRY_GAP = 0.015  # a compartment: the held object's bottom stops this far above the rim, to be centred again
 # (at most 20 steps: the first runs found a held book creeping down and tilting in the jaw while the arm
 # stalled within a few mm of a tighter tolerance)
+CARRY_SPEED = 0.4  # a compartment: the speed limit of the carry over it (the first runs found the book swung 15 degrees)
 ENTRY_SPEED = 0.15  # a compartment: the speed limit of the way in from there (drift across the way stays small)
 GRASP_CLEARANCE = 0.01  # the jaw must open this much wider than what it spans
 MAX_GRASP_SPAN = 2 * scene_lib.FINGER_MAX - GRASP_CLEARANCE
@@ -101,7 +102,7 @@ def long_grasp(category: categories.ObjectCategory) -> bool:
 
 
 def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float, float, float] | None = None,
-                    settle: bool = False) -> list[Phase]:
+                    settle: bool = False, pick_yaw: float | None = None) -> list[Phase]:
     """Pick ``obj`` and release it On / In ``target``: at the target's centre, or with ``slot`` =
     (dx, dy, yaw) at that world offset with the gripper at that yaw (a row, see :func:`row_slots`):
     the jaw across the row, so that opening it never reaches a neighbour, and a box gripped
@@ -136,6 +137,12 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
     dx, dy, yaw = slot
     hx, hy = categories.half_extents(oc)
     grip = dict(align_yaw=boxy, long_grasp=boxy, turn=0.5 * math.pi if hx >= hy else 0.0, yaw=yaw)
+    carry_speed = 0.8
+    if settle and long_grasp(oc):  # into a compartment: the jaw across the book's thickness (compartment_slot)
+        grip["turn"] = 0.0 if hx >= hy else 0.5 * math.pi
+        if pick_yaw is not None:  # the grasp nearest the book's own start yaw, not the slot's (a quarter turn away: a tie)
+            grip["yaw"] = pick_yaw
+        carry_speed = CARRY_SPEED  # a fast carry swings the held book about the jaw's axis
     high = max(above + ROW_CLEARANCE, g + 0.14)
     # settle: the held object's centre brought over the slot before going down, and again with its bottom
     # ENTRY_GAP above the rim (a compartment is only 1 cm wider than a book each way; the first runs found
@@ -151,7 +158,7 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
         Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **grip),
         Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **grip),
         Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.6, tol=0.015, yaw=yaw),
-        Phase(t.site, (dx, dy, high), CLOSE, speed=0.8, tol=0.012, yaw=yaw),
+        Phase(t.site, (dx, dy, high), CLOSE, speed=carry_speed, tol=0.012, yaw=yaw),
         *over,
         # The held object's centre, not the TCP, is brought over the slot (it may sit off-centre in the jaw).
         Phase(t.site, (dx, dy, release), CLOSE, speed=ENTRY_SPEED if settle else 0.3, tol=0.004, min_steps=6, yaw=yaw,
@@ -188,11 +195,14 @@ def row_slots(task: Task) -> dict[str, tuple[float, float, float]]:
 
 def compartment_slot(task: Task, atom) -> tuple[float, float, float] | None:
     """Where ``atom`` (In a caddy's compartment) releases its object: (0, 0, gripper yaw) at the
-    compartment's centre, the yaw putting a box gripped across its long side (a standing book) with
-    its long side along the compartment: as in a row, the long side lies across the gripper's yaw.
-    Of the two such yaws (a half turn apart, the same footprint) the one nearer the object's grasp
-    at the middle of its start yaws, so that the carry turns it by at most a quarter turn. None for
-    any other atom. Drawers are dropped into at their site like any container."""
+    compartment's centre, the yaw putting a standing book with its long side along the compartment.
+    Into a compartment the jaw closes across the book's thickness (``_pick_and_place`` with
+    ``settle``), so its long side lies along the gripper's yaw (the gripper's x axis); the row
+    code's grasp across a box's long side would close the 8 cm jaw on the book's 10 cm (a wedge
+    that held only by MJX's soft contact; BUILD_NOTES.md: desk caddy). Of the two such yaws (a
+    half turn apart, the same footprint) the one nearer the object's grasp at the middle of its
+    start yaws, so that the carry turns it by at most a quarter turn. None for any other atom.
+    Drawers are dropped into at their site like any container."""
     if atom.predicate != "In":
         return None
     t = task.entity(atom.args[1])
@@ -200,11 +210,18 @@ def compartment_slot(task: Task, atom) -> tuple[float, float, float] | None:
     if not (getattr(c, "part", False) and c.joint is None and c.container):
         return None
     along = 0.0 if c.inner_half[0] >= c.inner_half[1] else 0.5 * math.pi
-    carry = 0.5 * (t.region.yaw[0] + t.region.yaw[1]) + along + 0.5 * math.pi
+    carry = 0.5 * (t.region.yaw[0] + t.region.yaw[1]) + along
+    grasp = compartment_pick_yaw(task, atom)
+    return (0.0, 0.0, carry + math.pi * round((grasp - carry) / math.pi))
+
+
+def compartment_pick_yaw(task: Task, atom) -> float:
+    """The yaw the jaw is taken nearest at the grasp of what goes In a compartment: the grasp at the
+    middle of the object's start yaws (the slot's yaw may be a quarter turn from the book's, a tie
+    that the first runs saw broken towards joint 7's limit)."""
     o = task.entity(atom.args[0])
     hx, hy = categories.half_extents(categories.OBJECTS[o.category])
-    grasp = 0.5 * (o.region.yaw[0] + o.region.yaw[1]) + (0.5 * math.pi if hx >= hy else 0.0)
-    return (0.0, 0.0, carry + math.pi * round((grasp - carry) / math.pi))
+    return 0.5 * (o.region.yaw[0] + o.region.yaw[1]) + (0.0 if hx >= hy else 0.5 * math.pi)
 
 
 # Compartments the expert does not yet put a book In, by category, and why (measured: BUILD_NOTES.md,
@@ -213,8 +230,14 @@ def compartment_slot(task: Task, atom) -> tuple[float, float, float] | None:
 UNSOLVED_COMPARTMENTS = {
     "desk_caddy_back_compartment": "26 cm from the robot's base, the arm's elbow is at its limit before the held "
                                    "book's bottom is below the rim",
-    "desk_caddy_left_compartment": "the held book tilts in the jaw on the way in and lands on the rim",
 }
+
+
+def compartment_limit(task: Task, atom) -> str | None:
+    """Why the expert does not put ``atom``'s object In its compartment (None: it does, or not a compartment)."""
+    if compartment_slot(task, atom) is None:
+        return None
+    return UNSOLVED_COMPARTMENTS.get(task.entity(atom.args[1]).category)
 
 
 def _drawer(scene, fixture: str, open_: bool, start: float = 0.0) -> list[Phase]:
@@ -387,7 +410,8 @@ def phases_for(scene, task: Task) -> list[Phase]:
         elif pred in ("On", "In"):
             compartment = compartment_slot(task, atom)
             slot = slots.get(args[0]) or compartment
-            phases += _pick_and_place(scene, args[0], args[1], into=pred == "In", slot=slot, settle=compartment is not None)
+            phases += _pick_and_place(scene, args[0], args[1], into=pred == "In", slot=slot, settle=compartment is not None,
+                                      pick_yaw=compartment_pick_yaw(task, atom) if compartment is not None else None)
         elif pred in ("Open", "Close"):
             e = task.entity(args[0])
             joint = categories.FIXTURES[e.category].joint

@@ -36,9 +36,9 @@ def files(suite: str) -> list[str]:
 def expert_limit(task: Task) -> str | None:
     """Why the scripted expert (``sim/expert.py``) cannot solve ``task``, or None."""
     for atom in task.goal:
-        target = task.entity(atom.args[-1]).category
-        if expert_lib.compartment_slot(task, atom) is not None and target in expert_lib.UNSOLVED_COMPARTMENTS:
-            return f"{atom.args[1]}: {expert_lib.UNSOLVED_COMPARTMENTS[target]} (BUILD_NOTES.md: desk caddy)"
+        why = expert_lib.compartment_limit(task, atom)
+        if why is not None:
+            return f"{atom.args[1]}: {why} (BUILD_NOTES.md: desk caddy)"
         if atom.predicate in ("On", "In"):
             obj = task.entity(atom.args[0])
             width = expert_lib.grasp_span(categories.OBJECTS[obj.category])
