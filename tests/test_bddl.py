@@ -492,15 +492,12 @@ def test_expert_limit_reason_in_coverage():
     cov = libero.coverage("libero90")
     reason = cov["KITCHEN_SCENE3_put_the_frying_pan_on_the_stove.bddl"]
     assert reason.startswith("(expert) chefmate_8_frypan_1") and "wide" in reason
-    # the expert puts the book in the caddy's front, left and right compartments; the back one is refused
-    # with the reason of expert.UNSOLVED_COMPARTMENTS
+    # the expert puts the book in every compartment of the caddy (expert.UNSOLVED_COMPARTMENTS is empty)
     caddy = "STUDY_SCENE{}_pick_up_the_book_and_place_it_in_the_{}_compartment_of_the_caddy.bddl"
     for scene in (1, 2, 3):
         assert cov[caddy.format(scene, "front")] == cov[caddy.format(scene, "left")] == "ok"
         assert cov[caddy.format(scene, "right")] == "ok"
-    reason = cov[caddy.format(2, "back")]
-    assert reason.startswith("(expert) desk_caddy_1_back_contain_region: ") and "elbow" in reason
-    assert "elbow" in libero.coverage("libero10")[caddy.format(1, "back")]
+    assert cov[caddy.format(2, "back")] == libero.coverage("libero10")[caddy.format(1, "back")] == "ok"
     assert cov["STUDY_SCENE1_pick_up_the_yellow_and_white_mug_and_place_it_to_the_right_of_the_caddy.bddl"] == "ok"
 
 

@@ -224,13 +224,10 @@ def compartment_pick_yaw(task: Task, atom) -> float:
     return 0.5 * (o.region.yaw[0] + o.region.yaw[1]) + (0.0 if hx >= hy else 0.5 * math.pi)
 
 
-# Compartments the expert does not yet put a book In, by category, and why (measured: BUILD_NOTES.md,
-# desk caddy). The back one is the nearest the robot: 26 cm from its base, where the Panda's elbow is at
-# its limit before the held book's bottom is below the rim.
-UNSOLVED_COMPARTMENTS = {
-    "desk_caddy_back_compartment": "26 cm from the robot's base, the arm's elbow is at its limit before the held "
-                                   "book's bottom is below the rim",
-}
+# Compartments the expert does not yet put a book In, by category -> why (libero.expert_limit refuses their
+# tasks; measured: BUILD_NOTES.md, desk caddy). None today: the back one, 26 cm from the robot's base, has the
+# elbow (joint 4) at its limit with the held book 2.5 cm above the floor, from where it is released (4 / 4).
+UNSOLVED_COMPARTMENTS: dict[str, str] = {}
 
 
 def compartment_limit(task: Task, atom) -> str | None:
