@@ -649,7 +649,7 @@ def test_expert_puts_the_book_in_the_caddys_front_compartment_in_mjx():
 
     @jax.jit
     def run(keys, tb, plans):
-        # In holds after 70-85 steps (BUILD_NOTES.md: desk caddy); a failure stops at 120, not at 400
+        # In holds after 76-87 steps (BUILD_NOTES.md: desk caddy); a failure stops at 120, not at 400
         return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=CADDY_STEPS)
 
     final, _ = run(jax.random.split(jax.random.PRNGKey(0), 1), tb, plans)
