@@ -390,16 +390,67 @@ def test_caddy_compartments_hold_a_standing_book_along_them():
     assert not holds(centre["front"] + up, 0.5 * np.pi)  # in another compartment
     assert not holds(centre["back"] + up + [0.0, 0.0, 0.1], 0.5 * np.pi)  # above it
     slot = expert_lib.compartment_slot(t, t.goal[0])
-    # the back compartment runs along world y: the book's long side across the gripper's yaw, so yaw 0
-    # (not pi: LIBERO's book starts at -90..-45 degrees, gripped at 0..45)
-    assert slot == (0.0, 0.0, pytest.approx(0.0, abs=1e-9))
+    # the back compartment runs along world y: the book's long side along the gripper's yaw (its x
+    # axis), the jaw closing across the book's 3 cm thickness, so yaw -pi/2 (not pi/2: LIBERO's book
+    # starts at -90..-45 degrees, gripped at the same yaw)
+    assert slot == (0.0, 0.0, pytest.approx(-0.5 * np.pi))
     left = Atom("In", ("black_book_1", "desk_caddy_1_left_contain_region"))
-    assert expert_lib.compartment_slot(t, left)[2] == pytest.approx(0.5 * np.pi)  # along x: a quarter turn
+    assert expert_lib.compartment_slot(t, left)[2] == pytest.approx(0.0, abs=1e-9)  # along x: a quarter turn
     phases = expert_lib.phases_for(sc, t)
     assert phases[4].anchor == sc.entities[back].site and all(p.yaw == slot[2] for p in phases[3:9])
+    # into a compartment the jaw closes across the book's thickness (turn 0: its short side is body y);
+    # LIBERO's 10 cm book does not fit the 8 cm jaw the other way
+    assert all(p.long_grasp and p.turn == 0.0 for p in phases[:3])
+    # ... nearest the book's own start yaw (the middle of -90..-45 degrees), carried at CARRY_SPEED
+    assert all(p.yaw == pytest.approx(-0.375 * np.pi) for p in phases[:3])
+    assert phases[4].speed == expert_lib.CARRY_SPEED
     book_site = sc.entities["black_book_1"].site
     assert phases[5].held == book_site and phases[5].offset == phases[4].offset  # centred over it before going down
-    assert phases[6].held == book_site and phases[6].offset[2] < phases[5].offset[2]
+    # centred again with its bottom ENTRY_GAP above the rim, then in, down to 1 cm above the floor
+    comp = categories.FIXTURES["desk_caddy_back_compartment"]
+    assert phases[6].held == book_site
+    assert phases[6].offset[2] == pytest.approx(comp.rim_height + book.base_offset + book.grasp_height + expert_lib.ENTRY_GAP)
+    assert phases[7].held == book_site and phases[7].speed == expert_lib.ENTRY_SPEED
+    assert phases[7].offset[2] == pytest.approx(book.base_offset + book.grasp_height + 0.01)
+
+
+def test_caddy_compartment_in_needs_the_book_below_the_rim():
+    """A book lying flat across a compartment's wall tops (its centre 1.5 cm above the 8 cm rim:
+    inside the old rim + 2 cm bound) is not In it; one standing on its floor is. The other
+    containers keep their 2 cm above the rim (a bowl stands above a 3 cm tray's rim)."""
+    from sva_jax.sim import predicates
+
+    t = bddl.to_task(bddl.parse(_bundled("libero10", CADDY_BACK)))
+    sc = scene_lib.build_scene([t])
+    goal = predicates.goal_arrays(sc, t)
+    back = sc.entities["desk_caddy_1_back_contain_region"]
+    comp = categories.FIXTURES["desk_caddy_back_compartment"]
+    book = categories.OBJECTS["black_book"]
+    assert goal.params[0, 2] == pytest.approx(comp.rim_height)
+    d = mujoco.MjData(sc.mj_model)
+    mujoco.mj_kinematics(sc.mj_model, d)
+    centre = np.array(d.xpos[back.body])
+    holds = lambda p, quat: bool(predicates.atom_values(goal, _forward_pose(sc, "black_book_1", p, quat))[0])
+    standing = (np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4))  # its face along the compartment (world y)
+    assert holds(centre + [0.0, 0.0, book.base_offset], standing)
+    # flat on its face across the compartment: its 14 cm height along world x over both walls, its
+    # 3 cm thickness upright (body x, y, z -> world y, z, x), resting on the wall tops
+    flat = (0.5, 0.5, 0.5, 0.5)
+    lying = centre + [0.0, 0.0, comp.rim_height + 0.015]
+    assert lying[2] - centre[2] < comp.rim_height + 0.02  # within the old bound
+    assert not holds(lying, flat)
+    for c in ("basket", "wooden_tray"):
+        assert categories.OBJECTS[c].rim_slack == pytest.approx(0.02)
+
+
+def _forward_pose(sc, name, pos, quat):
+    """The predicates' fields with object ``name`` at ``pos`` with orientation ``quat`` (w, x, y, z)."""
+    d = mujoco.MjData(sc.mj_model)
+    d.qpos[:] = sc.home_qpos
+    adr = sc.entities[name].qpos_adr
+    d.qpos[adr : adr + 7] = (*pos, *quat)
+    mujoco.mj_forward(sc.mj_model, d)
+    return types.SimpleNamespace(**{k: jax.numpy.asarray(getattr(d, k)) for k in ("xpos", "xmat", "qpos", "qvel")})
 
 
 def _forward_yaw(sc, name, pos, yaw):
@@ -610,9 +661,12 @@ def test_expert_limit_reason_in_coverage(monkeypatch):
     assert reason.startswith("chefmate_8_frypan_1: 18 cm wide") and "centred top-down grasp" in reason
     monkeypatch.undo()
     cov = libero.coverage("libero90")
-    # the caddy's compartments are modelled (see the caddy test), the expert's carry into them is not yet reliable
-    reason = cov["STUDY_SCENE2_pick_up_the_book_and_place_it_in_the_left_compartment_of_the_caddy.bddl"]
-    assert reason.startswith("(expert) desk_caddy_1_left_contain_region") and "compartment" in reason
+    # the expert puts the book in every compartment of the caddy (expert.UNSOLVED_COMPARTMENTS is empty)
+    caddy = "STUDY_SCENE{}_pick_up_the_book_and_place_it_in_the_{}_compartment_of_the_caddy.bddl"
+    for scene in (1, 2, 3):
+        assert cov[caddy.format(scene, "front")] == cov[caddy.format(scene, "left")] == "ok"
+        assert cov[caddy.format(scene, "right")] == "ok"
+    assert cov[caddy.format(2, "back")] == libero.coverage("libero10")[caddy.format(1, "back")] == "ok"
     assert cov["STUDY_SCENE1_pick_up_the_yellow_and_white_mug_and_place_it_to_the_right_of_the_caddy.bddl"] == "ok"
     # the pan by its handle onto a support is in; into a shelf layer through the front it is not yet
     assert cov["KITCHEN_SCENE9_put_the_frying_pan_on_top_of_the_cabinet.bddl"] == "ok"
@@ -753,6 +807,9 @@ def test_expert_puts_a_bowl_in_the_bottom_drawer_and_closes_it_in_mjx():
     assert abs(bowl[0] - cabinet[0]) < 0.1 and abs(bowl[1] - cabinet[1]) < 0.12  # ... with the bowl inside the cabinet
 
 
+CADDY_STEPS = 120  # the shelf and caddy tests' rollout cap
+
+
 @pytest.mark.slow
 def test_expert_puts_a_book_under_the_shelf_in_mjx():
     """A shelf layer end to end in MJX, one world: the standing book slid in edge first through the open
@@ -767,8 +824,8 @@ def test_expert_puts_a_book_under_the_shelf_in_mjx():
     tb, plans = env.task_batch([0]), expert_lib.plan_batch(env, [0])
 
     @jax.jit
-    def run(keys, tb, plans):
-        return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=task.max_steps)
+    def run(keys, tb, plans):  # In holds after at most 61 steps (BUILD_NOTES.md): a failure stops at 120
+        return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=CADDY_STEPS)
 
     final, _ = run(jax.random.split(jax.random.PRNGKey(0), 1), tb, plans)
     assert bool(final.success[0]), int(final.step[0])
@@ -777,3 +834,32 @@ def test_expert_puts_a_book_under_the_shelf_in_mjx():
     book = np.asarray(data.xpos[env.scene.entities["yellow_book_1"].body])
     board = np.asarray(data.xpos[env.scene.entities["wooden_two_layer_shelf_1_bottom_region"].body])
     assert board[2] < book[2] < board[2] + categories.FIXTURES["wooden_two_layer_shelf_bottom_layer"].rim_height
+
+
+
+@pytest.mark.slow
+def test_expert_puts_the_book_in_the_caddys_front_compartment_in_mjx():
+    """A caddy compartment end to end in MJX, one world: the book carried over the front compartment,
+    centred again above its rim, lowered in standing (its face along the compartment) until In holds
+    (one MJX compile; BUILD_NOTES.md: desk caddy has the measured episodes)."""
+    from sva_jax.sim import env as env_lib
+    from sva_jax.sim import expert as expert_lib
+    from sva_jax.sim import rollout
+
+    name = "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_front_compartment_of_the_caddy"
+    task = next(t for t in get_suite("libero90") if t.name == name)
+    env = env_lib.TabletopEnv([task], env_lib.EnvConfig(render=False))
+    tb, plans = env.task_batch([0]), expert_lib.plan_batch(env, [0])
+
+    @jax.jit
+    def run(keys, tb, plans):
+        # In holds after 76-87 steps (BUILD_NOTES.md: desk caddy); a failure stops at 120, not at 400
+        return rollout.run_expert_until_done(env, jax.vmap(env.reset)(keys, tb), plans, max_steps=CADDY_STEPS)
+
+    final, _ = run(jax.random.split(jax.random.PRNGKey(0), 1), tb, plans)
+    assert bool(final.success[0]), int(final.step[0])
+    data = jax.tree.map(lambda x: x[0], final.data)
+    book = np.asarray(data.xmat[env.scene.entities["black_book_1"].body]).reshape(3, 3)
+    assert book[2, 2] > np.cos(np.radians(10.0))  # standing, not lying across the rim
+    # still held, the jaw closed on the book's 3 cm thickness (not wedged open on its 10 cm width)
+    assert np.asarray(data.qpos[env.scene.finger_qpos_adr]).max() < 0.025

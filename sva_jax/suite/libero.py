@@ -37,9 +37,9 @@ def expert_limit(task: Task) -> str | None:
     """Why the scripted expert (``sim/expert.py``) cannot solve ``task``, or None."""
     for atom in task.goal:
         target = categories.lookup(task.entity(atom.args[-1]).category)
-        if atom.predicate == "In" and getattr(target, "part", False) and target.joint is None and not target.front_entry:
-            return (f"{atom.args[1]}: the expert does not yet land a standing book upright in a 5 cm caddy "
-                    f"compartment (BUILD_NOTES.md: desk caddy)")
+        why = expert_lib.compartment_limit(task, atom)
+        if why is not None:
+            return f"{atom.args[1]}: {why} (BUILD_NOTES.md: desk caddy)"
         obj_category = categories.OBJECTS.get(task.entity(atom.args[0]).category)
         if (atom.predicate == "In" and getattr(target, "front_entry", False) and obj_category is not None
                 and obj_category.grasp_point != (0.0, 0.0)):
