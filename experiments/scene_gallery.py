@@ -15,7 +15,7 @@ import dataclasses
 import os
 import re
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 from sva_jax import cli
 
@@ -56,11 +56,11 @@ def render_scene(tasks, image_size: int, seed: int):
 
 
 def contact_sheet(cfg: GalleryConfig, listing: dict[str, list[tuple[str, object]]]) -> str:
+    command = f"python -m experiments.scene_gallery --suites {' '.join(cfg.suites)} --image-size {cfg.image_size}"
     lines = [f"# LIBERO scenes ({', '.join(cfg.suites)})", "",
-             f"The initial state of the first task listed under each scene, {cfg.image_size}x{cfg.image_size} agentview from "
-             f"`sva_jax.sim.render` (seed {cfg.seed}), and the language of every supported task of the scene. "
-             f"Written by `python -m experiments.scene_gallery --suites {' '.join(cfg.suites)} "
-             f"--image-size {cfg.image_size} --out {cfg.out}`.", ""]
+             (f"The initial state of the first task listed under each scene, {cfg.image_size}x{cfg.image_size} "
+              f"agentview from `sva_jax.sim.render` (seed {cfg.seed}), and the language of every supported task "
+              f"of the scene. Written by `{command} --out {cfg.out}`."), ""]
     for scene, entries in listing.items():
         lines += [f"## {scene}", ""]
         if os.path.isfile(os.path.join(cfg.out, f"{scene}.png")):
