@@ -21,6 +21,18 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 
 import pytest
 
+# The suite runs in two pytest-xdist workers (pyproject.toml: -n 2 --dist loadgroup). A file's tests stay in one
+# worker, so its module fixtures (a trained run, a compiled env) are built once; files that share a session
+# fixture are one group.
+SHARED_FIXTURE_GROUPS = {"test_generate": "generated_tiny", "test_execution": "generated_tiny"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.path.stem
+        item.add_marker(pytest.mark.xdist_group(SHARED_FIXTURE_GROUPS.get(module, module)))
+
+
 GENERATED_HW = (16, 16)
 GENERATED_MAX_STEPS = 120
 
