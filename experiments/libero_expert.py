@@ -13,7 +13,7 @@ import json
 import os
 import time
 
-from sva_jax import io, runtime
+from sva_jax import cli, io, runtime
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ["XLA_FLAGS"] = runtime.cpu_xla_flags(os.environ.get("XLA_FLAGS", ""))
@@ -58,7 +58,7 @@ def main():
         with open(args.out) as f:
             doc = json.load(f)
         if doc.get("states") != args.states:
-            raise SystemExit(f"error: {args.out}: states: {doc.get('states')} there, --states {args.states} here")
+            cli.fail(f"{args.out}: states: {doc.get('states')} there, --states {args.states} here")
     for suite in args.suites:
         chosen = [t for t in get_suite(suite) if not args.tasks or t.name in args.tasks]
         for scene, tasks in scenes(chosen).items():

@@ -75,9 +75,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     cfg = cli.parse(GalleryConfig, argv, prog="python -m experiments.scene_gallery")
     if cfg.image_size < 1:
         cli.fail(f"--image-size: must be >= 1, got {cfg.image_size}")
-    import cv2
-
     from sva_jax import io, runtime
+    from sva_jax.data.traces import save_png
 
     runtime.configure()
     with cli.exits_on(KeyError):  # an unknown suite
@@ -91,11 +90,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         start = time.perf_counter()
         first = entries[0][1].name
         tasks = [t for suite, t in entries if suite == entries[0][0]]  # the first suite's tasks of the scene
-        rgb = render_scene(tasks, cfg.image_size, cfg.seed)
-        ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        if not ok:
-            raise RuntimeError("cv2.imencode(.png) failed")
-        io.write_bytes(path, png.tobytes())
+        save_png(path, render_scene(tasks, cfg.image_size, cfg.seed))
         io.write_text(os.path.join(cfg.out, "README.md"), contact_sheet(cfg, listing))
         print(f"[{i}/{len(listing)}] {scene}: {path} ({first}, {time.perf_counter() - start:.0f} s)", flush=True)
     io.write_text(os.path.join(cfg.out, "README.md"), contact_sheet(cfg, listing))

@@ -169,18 +169,14 @@ def snapshot(cfg: SnapshotConfig) -> np.ndarray:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    import cv2
-
-    from sva_jax import cli, io, runtime
+    from sva_jax import cli, runtime
+    from sva_jax.data.traces import save_png
 
     runtime.configure()
     cfg = cli.parse(SnapshotConfig, argv, prog="python -m sva_jax.sim.hand")
     with cli.exits_on(ValueError, KeyError):  # unknown task, unknown suite
         rgb = snapshot(cfg)
-    ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError("cv2.imencode(.png) failed")
-    io.write_bytes(cfg.out, png.tobytes())
+    save_png(cfg.out, rgb)
     print(f"wrote {cfg.out} ({rgb.shape[1]}x{rgb.shape[0]}, {cfg.task}, step {cfg.steps})")
 
 

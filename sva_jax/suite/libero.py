@@ -49,10 +49,9 @@ def expert_limit(task: Task) -> str | None:
             return (f"{atom.args[0]}: the bottle slips out of the jaw on the carry over the rack in MJX "
                     f"(0 / 10; MuJoCo C 10 / 10; BUILD_NOTES.md: wine rack)")
         if atom.predicate in ("On", "In"):
-            obj = task.entity(atom.args[0])
-            width = expert_lib.grasp_span(categories.OBJECTS[obj.category])
+            width = expert_lib.grasp_span(obj_category)
             if width > expert_lib.MAX_GRASP_SPAN:
-                return (f"{obj.name}: {width * 100:.0f} cm wide, the expert's centred top-down grasp spans at most "
+                return (f"{atom.args[0]}: {width * 100:.0f} cm wide, the expert's centred top-down grasp spans at most "
                         f"{expert_lib.MAX_GRASP_SPAN * 100:.0f} cm")
     return None
 
