@@ -29,3 +29,29 @@ def test_experiment_runner_refuses_a_bad_flag_in_one_line(capsys):
         run_cli.main(["--experiment", "nope"])
     err = capsys.readouterr().err.strip().splitlines()
     assert exit_.value.code == 2 and len(err) == 1 and err[0].startswith("error: ") and "nope" in err[0], err
+
+
+@pytest.mark.parametrize("argv, names", [
+    (["--suites", "nope"], "--suites: unknown suite 'nope'"),
+    (["--states", "0"], "--states: must be >= 1"),
+    (["--states", "two"], "--states"),
+])
+def test_expert_sweep_refuses_bad_flags_in_one_line(argv, names, capsys):
+    from experiments import libero_expert
+
+    with pytest.raises(SystemExit) as exit_:
+        libero_expert.main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_.value.code == 2 and len(err) == 1 and err[0].startswith("error: ") and names in err[0], err
+
+
+def test_expert_sweep_refuses_a_table_of_other_states(tmp_path, capsys):
+    from experiments import libero_expert
+
+    out = tmp_path / "sweep.json"
+    out.write_text('{"states": 10, "seed": 0, "scenes": {}}')
+    with pytest.raises(SystemExit) as exit_:
+        libero_expert.main(["--suites", "tiny", "--states", "2", "--out", str(out)])
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err == f"error: {out}: states: 10 there, --states 2 here\n"
+    assert out.read_text() == '{"states": 10, "seed": 0, "scenes": {}}'  # nothing written
