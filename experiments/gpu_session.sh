@@ -13,6 +13,7 @@
 #             for every trained model, concurrently
 # Logs go to $ROOT/logs; every eval's metrics.json is copied to $ROOT/results/$M-$TRACES.json.
 # JAX's persistent compilation cache (sva_jax/runtime.py) makes reruns skip compilation.
+# VIDEOS=N saves N rollout videos per task and evaluation (0 by default).
 # PRESET / DEMOS / VALID / IMAGE_SIZE / MAX_EPISODE_STEPS select another preset's data (the CPU test uses tiny).
 set -uo pipefail
 PRESET=${PRESET:-gpu}
@@ -27,6 +28,7 @@ TIME_LIMIT_S=${TIME_LIMIT_S:-0}
 MEM_FRACTION=${MEM_FRACTION:-0.45}
 TRAIN_FLAGS=${TRAIN_FLAGS:-}
 EVAL_SETS=${EVAL_SETS:-"held_out train"}
+VIDEOS=${VIDEOS:-0}  # rollouts per task each evaluation saves as mp4 (the first of each task, pass or fail)
 mkdir -p "$ROOT/logs" "$ROOT/results"
 export PYTHONUNBUFFERED=1
 stamp() { date +%H:%M:%S; }
@@ -62,7 +64,7 @@ eval_one() {
   local model=$1 traces=$2 run="$ROOT/$1"
   [[ -f "$ROOT/results/$model-$traces.json" ]] && return 0
   XLA_PYTHON_CLIENT_MEM_FRACTION=$MEM_FRACTION python -m sva_jax.eval --run-dir "$run" --traces "$traces" \
-    --videos-per-task 0 --no-progress >>"$ROOT/logs/eval-$model-$traces.log" 2>&1 \
+    --videos-per-task "$VIDEOS" --no-progress >>"$ROOT/logs/eval-$model-$traces.log" 2>&1 \
     && cp "$run/eval/$traces/metrics.json" "$ROOT/results/$model-$traces.json"
 }
 

@@ -13,7 +13,7 @@ for f in "$ROOT"/logs/*.log; do
   [[ -f $f ]] && printf '%s: %s\n' "$(basename "$f")" "$(tr '\r' '\n' < "$f" | grep -v '^\s*$' | grep -v warp | tail -1 | cut -c1-220)"
 done
 if [[ -n "${OUT:-}" ]]; then  # one archive: the device tool brings back at most 8 files
-  tar czf "$OUT/session.tgz" -C "$ROOT" --exclude='*/checkpoints' --exclude='*.mcap' --exclude='*/videos' \
+  tar czf "$OUT/session.tgz" -C "$ROOT" --exclude='*/checkpoints' --exclude='*.mcap' \
     logs results $(cd "$ROOT" && ls -d */*/done.json */eval */config.json 2>/dev/null) 2>/dev/null
 fi
 true
