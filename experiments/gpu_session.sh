@@ -27,6 +27,7 @@ MODELS=${MODELS:-"sva dp_tr"}
 TIME_LIMIT_S=${TIME_LIMIT_S:-0}
 MEM_FRACTION=${MEM_FRACTION:-0.45}
 TRAIN_FLAGS=${TRAIN_FLAGS:-}
+EVAL_FLAGS=${EVAL_FLAGS:-}  # extra sva_jax.eval flags (e.g. --seeds 1), for every evaluation
 EVAL_SETS=${EVAL_SETS:-"held_out train"}
 VIDEOS=${VIDEOS:-0}  # rollouts per task each evaluation saves as mp4 (the first of each task, pass or fail)
 mkdir -p "$ROOT/logs" "$ROOT/results"
@@ -64,7 +65,7 @@ eval_one() {
   local model=$1 traces=$2 run="$ROOT/$1"
   [[ -f "$ROOT/results/$model-$traces.json" ]] && return 0
   XLA_PYTHON_CLIENT_MEM_FRACTION=$MEM_FRACTION python -m sva_jax.eval --run-dir "$run" --traces "$traces" \
-    --videos-per-task "$VIDEOS" --no-progress >>"$ROOT/logs/eval-$model-$traces.log" 2>&1 \
+    --videos-per-task "$VIDEOS" --no-progress $EVAL_FLAGS >>"$ROOT/logs/eval-$model-$traces.log" 2>&1 \
     && cp "$run/eval/$traces/metrics.json" "$ROOT/results/$model-$traces.json"
 }
 

@@ -20,7 +20,7 @@ import tyro
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    variant: Literal["fused", "materialized", "no_shadows"] = "fused"
+    variant: Literal["fused", "materialized", "loop", "no_shadows"] = "fused"  # RenderConfig.hits, or fused without shadows
     batch: int = 90  # the held-out evaluation's batch (6 tasks x 5 traces x 3 seeds)
     image_size: int = 128
     out: str | None = None
@@ -41,7 +41,7 @@ def main(a: Args) -> dict:
     tasks = get_suite("tiny")
     env = env_lib.TabletopEnv(tasks, env_lib.EnvConfig(image_size=(a.image_size,) * 2, render=False))
     rcfg = render_lib.RenderConfig(height=a.image_size, width=a.image_size, shadows=a.variant != "no_shadows",
-                                   materialize_hits=a.variant == "materialized")
+                                   hits="fused" if a.variant == "no_shadows" else a.variant)
     renderer = render_lib.Renderer(env.mj_model, rcfg)
     ids = [i % len(tasks) for i in range(a.batch)]
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), a.batch), env.task_batch(ids))

@@ -1,6 +1,7 @@
 """Benchmarks: ``python -m sva_jax.bench {sim,models,vae} [options] [--out results.json]``.
 
-``sim`` measures, on whatever JAX backend is active:
+``sim`` measures, on whatever JAX backend is active, for each scene of a suite (one MuJoCo model each;
+``--scenes`` picks some):
   * control steps/s of the vmapped env (physics substeps included) per batch size,
   * rendered frames/s of the pure-JAX renderer (agentview RGB) at one batch size,
   * compile times of each,
@@ -27,21 +28,21 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 import numpy as np
-import tyro
 
-from sva_jax import runtime
+from sva_jax import cli, io, runtime
 
 
 @dataclasses.dataclass(frozen=True)
 class SimBench:
     suite: str = "tiny"
+    scenes: tuple[str, ...] = ()  # scenes of the suite to measure, one model each (default: every scene)
     batch_sizes: tuple[int, ...] = (256, 1024, 4096)
     steps: int = 20  # control steps per timed call (one lax.scan)
     render_batch: int = 256
     image_size: int = 128
     render_repeats: int = 5
-    expert_episodes: int = 50  # randomized initial states per task
-    expert_max_steps: int = 300
+    expert_episodes: int = 50  # randomized initial states per task (0: no expert run)
+    expert_max_steps: int | None = None  # step limit of the expert run (default: the scene's longest task limit)
     seed: int = 0
     out: str | None = None
 
@@ -54,32 +55,56 @@ def _timed(fn, *args):
 
 def _write_json(path: str | None, results: dict) -> None:
     """Atomically (re)write the results so far: a run cut short still leaves what it measured."""
-    if not path:
-        return
-    from sva_jax.train.checkpoint import write_json
+    if path:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        io.write_json(path, results, indent=2)
 
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    write_json(path, results)
+
+def sim_scenes(cfg: SimBench) -> dict:
+    """The chosen scenes' tasks ({scene: tasks}); a KeyError / ValueError names a bad --suite / --scenes."""
+    from sva_jax.suite import get_suite, scenes
+
+    try:
+        by_scene = scenes(get_suite(cfg.suite))
+    except KeyError as e:
+        raise KeyError(f"--suite: {cli.message(e)}") from None
+    unknown = [s for s in cfg.scenes if s not in by_scene]
+    if unknown:
+        raise ValueError(f"--scenes: {unknown} not in suite {cfg.suite!r}; known: {list(by_scene)}")
+    return {name: by_scene[name] for name in cfg.scenes} if cfg.scenes else by_scene
 
 
 def bench_sim(cfg: SimBench) -> dict:
+    """Every chosen scene measured in turn; ``results["scenes"][scene]`` holds its numbers (the JSON at
+    ``--out`` is rewritten after each measurement, so an interrupted run keeps what it measured)."""
+    from sva_jax.sim import env as env_lib
+
+    by_scene = sim_scenes(cfg)
+    physics = env_lib.EnvConfig().physics
+    results: dict = {
+        "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
+        "python": platform.python_version(), "suite": cfg.suite, "substeps": physics.substeps,
+        "timestep": physics.timestep, "scenes": {},
+    }
+    for name in by_scene:
+        print(f"scene {name} ({len(by_scene[name])} tasks)", flush=True)
+        results["scenes"][name] = row = {"tasks": len(by_scene[name]), "physics": {}, "render": {}, "expert": {}}
+        _bench_scene(cfg, by_scene[name], row, lambda: _write_json(cfg.out, results))
+    return results
+
+
+def _bench_scene(cfg: SimBench, tasks, row: dict, save) -> None:
+    """One scene's physics, render and expert numbers into ``row``; ``save()`` after each."""
     from sva_jax.sim import env as env_lib
     from sva_jax.sim import expert as expert_lib
     from sva_jax.sim import rollout
-    from sva_jax.suite import get_suite
 
-    tasks = get_suite(cfg.suite)
     env = env_lib.TabletopEnv(tasks, env_lib.EnvConfig(image_size=(cfg.image_size, cfg.image_size)))
-    results: dict = {
-        "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
-        "python": platform.python_version(), "suite": cfg.suite, "substeps": env.config.physics.substeps,
-        "timestep": env.config.physics.timestep, "physics": {}, "render": {}, "expert": {},
-    }
     key = jax.random.PRNGKey(cfg.seed)
 
     def world_batch(n):
         ids = [i % len(tasks) for i in range(n)]
-        return env.task_batch(ids), expert_lib.plan_batch(env, ids), jax.random.split(jax.random.fold_in(key, n), n)
+        return env.task_batch(ids), jax.random.split(jax.random.fold_in(key, n), n)
 
     reset = jax.jit(jax.vmap(env.reset))
 
@@ -91,7 +116,7 @@ def bench_sim(cfg: SimBench) -> dict:
         return jax.lax.scan(body, state, actions)[0]
 
     for n in cfg.batch_sizes:
-        tb, _, keys = world_batch(n)
+        tb, keys = world_batch(n)
         state, t_reset = _timed(reset, keys, tb)
         actions = 0.3 * jax.random.uniform(jax.random.fold_in(key, 1), (cfg.steps, n, 7), minval=-1, maxval=1)
         t = time.perf_counter()
@@ -100,12 +125,12 @@ def bench_sim(cfg: SimBench) -> dict:
         _, t_run = _timed(compiled, state, actions)
         _, t_run = _timed(compiled, state, actions)  # second call: no first-call effects
         sps = n * cfg.steps / t_run
-        results["physics"][str(n)] = {"steps_per_s": sps, "compile_s": t_compile, "reset_compile_and_run_s": t_reset}
+        row["physics"][str(n)] = {"steps_per_s": sps, "compile_s": t_compile, "reset_compile_and_run_s": t_reset}
         print(f"physics batch {n:5d}: {sps:12,.0f} control steps/s  (compile {t_compile:.1f} s)", flush=True)
-        _write_json(cfg.out, results)
+        save()
 
     n = cfg.render_batch
-    tb, _, keys = world_batch(n)
+    tb, keys = world_batch(n)
     state = reset(keys, tb)
     render = jax.jit(jax.vmap(env.render))
     t = time.perf_counter()
@@ -117,20 +142,23 @@ def bench_sim(cfg: SimBench) -> dict:
         img = compiled(state.data)
     jax.block_until_ready(img)
     fps = n * cfg.render_repeats / (time.perf_counter() - t)
-    results["render"] = {"batch": n, "image_size": cfg.image_size, "frames_per_s": fps, "compile_s": t_compile,
-                         "shadows": env.config.shadows}
+    row["render"] = {"batch": n, "image_size": cfg.image_size, "frames_per_s": fps, "compile_s": t_compile,
+                     "shadows": env.config.shadows, "geoms": int(env.mj_model.ngeom)}
     print(f"render batch {n} at {cfg.image_size}x{cfg.image_size}: {fps:,.0f} frames/s (compile {t_compile:.1f} s)", flush=True)
-    _write_json(cfg.out, results)
+    save()
 
+    if cfg.expert_episodes < 1:
+        return
     ids = [i for i in range(len(tasks)) for _ in range(cfg.expert_episodes)]
     tb = env.task_batch(ids)
     plans = expert_lib.plan_batch(env, ids)
     keys = jax.random.split(jax.random.fold_in(key, 2), len(ids))
+    limit = cfg.expert_max_steps or max(t.max_steps for t in tasks)
 
     @jax.jit
     def expert_run(keys, tb, plans):
         st = jax.vmap(env.reset)(keys, tb)
-        return rollout.run_expert_until_done(env, st, plans, cfg.expert_max_steps)[0]
+        return rollout.run_expert_until_done(env, st, plans, limit)[0]
 
     t = time.perf_counter()
     compiled = expert_run.lower(keys, tb, plans).compile()
@@ -139,12 +167,12 @@ def bench_sim(cfg: SimBench) -> dict:
     success = np.asarray(final.success).reshape(len(tasks), cfg.expert_episodes)
     steps = np.asarray(final.step).reshape(len(tasks), cfg.expert_episodes)
     for i, task in enumerate(tasks):
-        results["expert"][task.name] = {"success_rate": float(success[i].mean()), "episodes": cfg.expert_episodes,
-                                        "mean_steps": float(steps[i].mean())}
+        row["expert"][task.name] = {"success_rate": float(success[i].mean()), "episodes": cfg.expert_episodes,
+                                    "mean_steps": float(steps[i].mean())}
         print(f"expert {task.name:40s} {success[i].mean() * 100:5.1f} %  ({steps[i].mean():.0f} steps)", flush=True)
-    results["expert_run"] = {"worlds": len(ids), "compile_s": t_compile, "run_s": t_run}
+    row["expert_run"] = {"worlds": len(ids), "compile_s": t_compile, "run_s": t_run, "max_steps": limit}
     print(f"expert batch of {len(ids)} worlds: {t_run:.1f} s after a {t_compile:.1f} s compile", flush=True)
-    return results
+    save()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -302,12 +330,13 @@ BENCHES = {"sim": (SimBench, bench_sim), "models": (ModelBench, bench_models), "
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] not in BENCHES:
-        print(f"usage: python -m sva_jax.bench {{{','.join(BENCHES)}}} [options]   (--help for options)",
-              file=sys.stderr)
-        raise SystemExit(2)
+        cli.fail(f"usage: python -m sva_jax.bench {{{','.join(BENCHES)}}} [options]   (--help for options)")
     cls, fn = BENCHES[argv[0]]
+    cfg = cli.parse(cls, argv[1:], prog=f"python -m sva_jax.bench {argv[0]}")
+    if isinstance(cfg, SimBench):
+        with cli.exits_on(ValueError, KeyError):
+            sim_scenes(cfg)  # a bad --suite / --scenes is refused before anything compiles
     runtime.configure()
-    cfg = tyro.cli(cls, args=argv[1:], prog=f"python -m sva_jax.bench {argv[0]}")
     _write_json(cfg.out, fn(cfg))
 
 

@@ -12,6 +12,7 @@ replanning step is compiled for the replay.
 """
 
 import dataclasses
+import json
 import math
 import os
 import subprocess
@@ -289,3 +290,41 @@ def test_configure_leaves_xla_flags_alone_with_a_gpu_plugin(monkeypatch):
     monkeypatch.setattr(runtime, "_accelerator_plugin", lambda: False)
     runtime.configure()
     assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/nonexistent --xla_cpu_use_fusion_emitters=false"
+
+
+def _session(env, *args, script="gpu_session.sh"):
+    return subprocess.run(["bash", os.path.join(REPO, "experiments", script), *args], capture_output=True,
+                          text=True, env=env, cwd=REPO, timeout=1500)
+
+
+def test_gpu_session_script_trains_evaluates_and_resumes_on_the_tiny_preset(data_dir, tmp_path):
+    """The one-GPU recipe's script end to end on CPU (tiny preset, the session's generated data): SVA's three
+    stages, the held-out evaluation with a video per task, a rerun that redoes nothing, and the archive
+    poll_session.sh brings back."""
+    import shutil
+    import tarfile
+
+    root, out, data = tmp_path / "session", tmp_path / "out", str(tmp_path / "data")
+    out.mkdir()
+    shutil.copytree(data_dir, data)  # the generator finds every file complete and only writes its report
+    env = dict(os.environ, PRESET="tiny", ROOT=str(root), DATA=data, DEMOS="3", VALID="1", IMAGE_SIZE="16",
+               MAX_EPISODE_STEPS=str(MAX_STEPS), MODELS="sva", EVAL_SETS="held_out", VIDEOS="1",
+               TRAIN_FLAGS="--vae-stage.steps 2 --pretrain.steps 2 --finetune.steps 2",
+               EVAL_FLAGS="--seeds 1 --max-steps 16 --windows 8", PYTHONPATH=REPO,
+               PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
+    first = _session(env)
+    assert first.returncode == 0, first.stdout + first.stderr[-3000:]
+    assert "data: done" in first.stdout and "train sva: done" in first.stdout and "eval sva --traces held_out: done" in first.stdout
+    metrics = json.load(open(root / "results" / "sva-held_out.json"))
+    assert metrics["metrics"]["episodes"] == len(TASKS)  # one valid demo per task x --seeds 1 (EVAL_FLAGS)
+    videos = sorted(os.listdir(root / "sva" / "eval" / "held_out" / "videos"))
+    assert len(videos) == len(TASKS), videos  # VIDEOS=1: the first episode of each task
+    logs = {p.name: p.read_text() for p in (root / "logs").iterdir()}
+    again = _session(env)  # every step's output exists: nothing runs again
+    assert again.returncode == 0 and "data:" not in again.stdout, again.stdout
+    assert {p.name: p.read_text() for p in (root / "logs").iterdir()} == logs
+    polled = _session(dict(env, OUT=str(out), LOG=str(tmp_path / "session.log")), "1", script="poll_session.sh")
+    assert polled.returncode == 0, polled.stderr
+    names = tarfile.open(out / "session.tgz").getnames()
+    assert "results/sva-held_out.json" in names and any(n.endswith(".mp4") for n in names), names
+    assert not any("checkpoints" in n for n in names)
