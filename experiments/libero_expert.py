@@ -28,6 +28,13 @@ class ExpertSweepConfig:
     out: str | None = None  # JSON file the results are added to, scene by scene
 
 
+def initial_keys(num_tasks: int, states: int, seed: int = 0):
+    """The reset keys of a scene's batch, task by task (``states`` per task): task j's are [j * states:(j + 1) * states]."""
+    import jax
+
+    return jax.random.split(jax.random.PRNGKey(seed), num_tasks * states)
+
+
 def run_scene(tasks, states: int, seed: int = 0):
     import jax
     import numpy as np
@@ -39,7 +46,7 @@ def run_scene(tasks, states: int, seed: int = 0):
     env = env_lib.TabletopEnv(tasks, env_lib.EnvConfig(render=False))
     ids = [i for i in range(len(tasks)) for _ in range(states)]
     tb, plans = env.task_batch(ids), expert_lib.plan_batch(env, ids)
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(ids))
+    keys = initial_keys(len(tasks), states, seed)
     limit = max(t.max_steps for t in tasks)
 
     @jax.jit
