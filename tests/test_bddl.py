@@ -652,6 +652,42 @@ def test_frying_pan_is_gripped_by_its_handle():
     assert not plan.grasp[8:].any()  # padding
 
 
+SALAD_TRAY = "LIVING_ROOM_SCENE4_pick_up_the_salad_dressing_and_put_it_in_the_tray.bddl"
+
+
+def test_round_object_near_the_base_is_picked_from_the_side():
+    """The salad dressing starts 23-28 cm from the robot's base, where the arm cannot reach straight down over
+    it: the plan turns the wrist, comes down beside it (away from the base) and slides in along the open jaw.
+    Of every supported task's moved objects it is the only one so near (every other plan is unchanged)."""
+    from sva_jax.sim import expert as expert_lib
+
+    t = bddl.to_task(bddl.parse(_bundled("libero90", SALAD_TRAY)))
+    sc = scene_lib.build_scene([t])
+    phases, site = expert_lib.phases_for(sc, t), sc.entities["new_salad_dressing_1"].site
+    assert all(p.anchor == site and p.yaw == expert_lib.NEAR_BASE_YAW for p in phases[:4])
+    side, grasp = np.array(phases[1].offset), np.array(phases[2].offset)
+    assert np.linalg.norm(side[:2]) == pytest.approx(expert_lib.SIDE_ENTRY) and side[0] > 0.0  # beside it, away from the base
+    assert side[2] == grasp[2] == categories.OBJECTS["new_salad_dressing"].grasp_height and not grasp[:2].any()
+    assert (phases[2].grip, phases[3].grip) == (expert_lib.OPEN, expert_lib.CLOSE) and phases[4].yaw == 0.0
+    near = {(s, task.name, a.args[0]) for s in ("libero10", "libero90") for task in get_suite(s) for a in task.goal
+            if a.predicate in ("On", "In") and expert_lib.near_base(task, a.args[0])}
+    assert near == {("libero90", t.name, "new_salad_dressing_1")}
+
+
+def test_joint_atom_that_holds_at_the_start_is_left_alone():
+    """LIBERO's "put both moka pots on the stove" starts with the stove on: the plan moves the pots only (pushing
+    the knob on from its stop timed out phase after phase); a stove that starts off is still turned on."""
+    from sva_jax.sim import expert as expert_lib
+
+    both = bddl.to_task(bddl.parse(_bundled("libero10", "KITCHEN_SCENE8_put_both_moka_pots_on_the_stove.bddl")))
+    off = bddl.to_task(bddl.parse(_bundled("libero10", STOVE_MOKA)))
+    for t, on in ((both, True), (off, False)):
+        sc = scene_lib.build_scene([t])
+        knob = sc.entities["flat_stove_1"].pivot_site
+        assert expert_lib.holds_at_start(t, Atom("TurnOn", ("flat_stove_1",))) == on
+        assert any(p.anchor == knob for p in expert_lib.phases_for(sc, t)) != on
+
+
 def test_expert_limit_reason_in_coverage(monkeypatch):
     # a pan gripped at its centre is too wide for the jaw
     pan = categories.OBJECTS["chefmate_8_frypan"]

@@ -86,6 +86,14 @@ CARRY_SPEED = 0.4  # a compartment: the speed limit of the carry over it (the fi
 ENTRY_SPEED = 0.15  # a compartment: the speed limit of the way in from there (drift across the way stays small)
 GRASP_CLEARANCE = 0.01  # the jaw must open this much wider than what it spans
 MAX_GRASP_SPAN = 2 * scene_lib.FINGER_MAX - GRASP_CLEARANCE
+# A round object whose region's centre is this close to the robot's base (horizontally) is out of reach
+# straight down from above at the usual wrist yaw: over the salad dressing 23-28 cm from the base the elbow
+# (joint 4) is at its limit and the TCP stops 2-8 cm short (BUILD_NOTES.md: the expert at 10 initial states).
+# It is gripped with the wrist turned to NEAR_BASE_YAW (any yaw grips a round object alike), from which the
+# arm reaches the grasp height within a centimetre, coming in sideways along the open jaw (_side_pick).
+NEAR_BASE = 0.28
+NEAR_BASE_YAW = -2.8  # the jaw's x axis points back towards the robot; joint 7 ends 0.2-0.5 rad from its limit
+SIDE_ENTRY = 0.05  # the way in starts this far along the jaw's -x axis (away from the base), at the grasp height
 
 
 def grasp_span(category: categories.ObjectCategory) -> float:
@@ -106,12 +114,42 @@ def long_grasp(category: categories.ObjectCategory) -> bool:
     return any(p.kind == "box" and p.collide for p in category.parts) and 2 * max(hx, hy) > MAX_GRASP_SPAN
 
 
+def near_base(task: Task, obj: str) -> bool:
+    """Whether ``obj`` is round (a prism gripped at its centre: the same grasp at any wrist yaw) and starts
+    within ``NEAR_BASE`` of the robot's base, where it is picked from the side (:func:`_side_pick`)."""
+    e = task.entity(obj)
+    c = categories.OBJECTS[e.category]
+    round_ = c.grasp_point == (0.0, 0.0) and all(p.kind == "prism" for p in c.parts if p.collide)
+    (x, y), (bx, by) = e.region.center, scene_lib.ROBOT_BASE[:2]
+    return round_ and math.hypot(x - bx, y - by) < NEAR_BASE
+
+
+def _side_pick(o, g: float) -> list[Phase]:
+    """The pick of a round object near the robot's base (:func:`near_base`): the wrist at ``NEAR_BASE_YAW``
+    down to the grasp height ``SIDE_ENTRY`` beside the object along the jaw's -x axis (away from the
+    base), in along that axis between the open fingers, which close on it there, and the lift back out
+    along the way in (straight up, the elbow is at its limit again), the wrist turning back to yaw 0 on
+    the way. Tolerances of 1 cm: so near the base the arm settles up to 9 mm from a waypoint (DLS with
+    the posture pull). Tried and worse (MuJoCo C, 10 states): the lift or the whole carry with the wrist
+    still turned (joint 7 at its limit: the lift stalled, the bottle slipped out on the carry)."""
+    yaw = NEAR_BASE_YAW
+    bx, by = -SIDE_ENTRY * math.cos(yaw), -SIDE_ENTRY * math.sin(yaw)
+    return [
+        Phase(o.site, (bx, by, g + 0.09), OPEN, speed=1.0, tol=0.012, yaw=yaw),
+        Phase(o.site, (bx, by, g), OPEN, speed=0.5, tol=0.01, yaw=yaw),
+        Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.3, tol=0.01, min_steps=4, yaw=yaw),
+        Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, yaw=yaw),
+        Phase(o.site, (bx, by, g + 0.14), CLOSE, speed=0.6, tol=0.015),
+    ]
+
+
 def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float, float, float] | None = None,
-                    settle: bool = False, pick_yaw: float | None = None) -> list[Phase]:
+                    settle: bool = False, pick_yaw: float | None = None, side: bool = False) -> list[Phase]:
     """Pick ``obj`` and release it On / In ``target``: at the target's centre, or with ``slot`` =
     (dx, dy, yaw) at that world offset with the gripper at that yaw (a row, see :func:`row_slots`):
     the jaw across the row, so that opening it never reaches a neighbour, and a box gripped
-    across its long side, so that its short side lies along the row."""
+    across its long side, so that its short side lies along the row. ``side``: a round object near
+    the robot's base, picked from the side (:func:`_side_pick`; without a slot only)."""
     o, t = scene.entities[obj], scene.entities[target]
     oc, tc = categories.lookup(o.category), categories.lookup(t.category)
     g = oc.grasp_height
@@ -128,7 +166,7 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
         pick = dict(align_yaw=boxy)
         if long_grasp(oc):  # the jaw (the gripper's y) across the box's thickness: turn 0 if its long side is x
             pick = dict(align_yaw=True, long_grasp=True, turn=0.0 if hx >= hy else 0.5 * math.pi)
-        lift = [
+        lift = _side_pick(o, g) if side else [
             Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
             Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
             Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
@@ -457,11 +495,30 @@ def stack_level(task: Task, atom) -> int:
     return level
 
 
+def holds_at_start(task: Task, atom) -> bool:
+    """Whether a fixture's joint atom (Open / Close / TurnOn / TurnOff) already holds at the episode's
+    start, so that its plan has nothing to do: LIBERO's "put both moka pots on the stove" starts with
+    the stove on and asks for it on, and the knob's plan, pushing on from 1.09 rad to 2.4 against
+    the 1.57 stop, timed out phase after phase (246 of the 520 steps, before the pots were moved)."""
+    if atom.predicate not in ("Open", "Close", "TurnOn", "TurnOff"):
+        return False
+    joint, start = _joint_start(task, atom.args[0])
+    return start >= joint.on_threshold if atom.predicate in ("Open", "TurnOn") else start <= joint.off_threshold
+
+
+def _joint_start(task: Task, fixture: str) -> tuple[categories.Joint, float]:
+    """A fixture's joint and its value at the episode's start (its closed / off default, or the task's own)."""
+    e = task.entity(fixture)
+    joint = categories.FIXTURES[e.category].joint
+    return joint, joint.default if e.joint_init is None else e.joint_init
+
+
 def phases_for(scene, task: Task) -> list[Phase]:
     """The phase list that solves ``task`` (goal atoms are solved in order, except that a fixture
     receiving a row of objects is worked first: the row would stand in its lever's way; that a
     drawer is closed only after what goes In it ("close the drawer" may come first in a goal); and
-    that a stack is built bottom first, :func:`stack_level`)."""
+    that a stack is built bottom first, :func:`stack_level`); a joint atom that holds from the start is
+    left alone (:func:`holds_at_start`)."""
     slots = row_slots(task)
     row_targets = {a.args[1] for a in task.goal if a.predicate in ("On", "In") and a.args[0] in slots}
     filled = {a.args[1] for a in task.goal if a.predicate == "In"}  # a drawer is closed after things go In it
@@ -471,6 +528,8 @@ def phases_for(scene, task: Task) -> list[Phase]:
     phases: list[Phase] = []
     for atom in goal:
         pred, args = atom.predicate, atom.args
+        if holds_at_start(task, atom):
+            continue
         if pred == "In" and getattr(categories.lookup(task.entity(args[1]).category), "front_entry", False):
             phases += _into_cavity(scene, task, args[0], args[1])
         elif pred == "On" and categories.OBJECTS[task.entity(args[0]).category].grasp_point != (0.0, 0.0):
@@ -479,19 +538,16 @@ def phases_for(scene, task: Task) -> list[Phase]:
             compartment = compartment_slot(task, atom)
             slot = slots.get(args[0]) or compartment
             phases += _pick_and_place(scene, args[0], args[1], into=pred == "In", slot=slot, settle=compartment is not None,
-                                      pick_yaw=compartment_pick_yaw(task, atom) if compartment is not None else None)
+                                      pick_yaw=compartment_pick_yaw(task, atom) if compartment is not None else None,
+                                      side=slot is None and near_base(task, args[0]))
         elif pred in ("Open", "Close"):
-            e = task.entity(args[0])
-            joint = categories.FIXTURES[e.category].joint
-            start = joint.default if e.joint_init is None else e.joint_init
+            joint, start = _joint_start(task, args[0])
             if joint.role == "door":
                 phases += _door(scene, task, args[0], open_=pred == "Open", start=start)
             else:
                 phases += _drawer(scene, args[0], open_=pred == "Open", start=start)
         else:
-            e = task.entity(args[0])
-            joint = categories.FIXTURES[e.category].joint
-            start = joint.default if e.joint_init is None else e.joint_init
+            _, start = _joint_start(task, args[0])
             phases += _knob(scene, args[0], turn_on=pred == "TurnOn", start=start)
     if len(phases) > MAX_PHASES:
         raise ValueError(f"task {task.name!r}: expert plan has {len(phases)} phases, at most {MAX_PHASES}")
