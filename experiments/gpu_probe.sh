@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Short GPU measurements that need no dataset, concurrently (compilation is CPU-bound):
 #   the SVA train step with and without the latent cache (python -m sva_jax.bench models), and the
-#   renderer's compile time from an empty cache, fused vs materialized hit distances (experiments/render_compile.py).
+#   renderer's compile time from an empty cache, with and without shadow rays (experiments/render_compile.py).
 # Writes experiments/results/*.json (or $RESULTS).
 set -uo pipefail
 RESULTS=${RESULTS:-experiments/results}
@@ -12,7 +12,7 @@ for c in latent-cache no-latent-cache; do
   SVA_JAX_CACHE=0 python -m sva_jax.bench models --preset gpu --model sva "--$c" \
     --out "$RESULTS/bench_models_${dev}_$c.json" > "$RESULTS/bench_models_${dev}_$c.log" 2>&1 &
 done
-for v in fused materialized; do
+for v in shadows no_shadows; do
   python -m experiments.render_compile --variant "$v" --out "$RESULTS/render_compile_${dev}_$v.json" \
     > "$RESULTS/render_compile_${dev}_$v.log" 2>&1 &
 done

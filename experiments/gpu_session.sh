@@ -34,6 +34,12 @@ mkdir -p "$ROOT/logs" "$ROOT/results"
 export PYTHONUNBUFFERED=1
 stamp() { date +%H:%M:%S; }
 
+# Every declared dependency first: a machine without one stops here, not after its data generation.
+deps=$(python -m experiments.check_deps --optional imageio-ffmpeg) || { echo "$(stamp) dependencies: FAILED"; echo "$deps"; exit 1; }
+if [[ "$deps" == *"missing: imageio-ffmpeg"* && "$VIDEOS" != 0 ]]; then
+  echo "$(stamp) dependencies: no imageio-ffmpeg, so no videos (VIDEOS=0)"; VIDEOS=0
+fi
+
 bench_models() {  # train-step benchmark with and without the latent cache, while the demos are generated
   for c in latent-cache no-latent-cache; do
     [[ -f "$ROOT/results/bench_models_$c.json" ]] && continue

@@ -1,7 +1,7 @@
 """Compile time of the renderer's batched program from an empty cache, per RenderConfig variant.
 
-    python -m experiments.render_compile --variant fused --out experiments/results/render_compile.json
-    python -m experiments.render_compile --variant materialized --out ...
+    python -m experiments.render_compile --variant shadows --out experiments/results/render_compile.json
+    python -m experiments.render_compile --variant no_shadows --out ...
 
 One variant per process (JAX's persistent cache is turned off here), so every compile starts cold.
 Appends {variant, device, batch, image_size, compile_s, frames_per_s} to the JSON list at --out.
@@ -20,7 +20,7 @@ import tyro
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    variant: Literal["fused", "materialized", "loop", "no_shadows"] = "fused"  # RenderConfig.hits, or fused without shadows
+    variant: Literal["shadows", "no_shadows"] = "shadows"  # with or without the shadow rays
     batch: int = 90  # the held-out evaluation's batch (6 tasks x 5 traces x 3 seeds)
     image_size: int = 128
     out: str | None = None
@@ -40,8 +40,7 @@ def main(a: Args) -> dict:
 
     tasks = get_suite("tiny")
     env = env_lib.TabletopEnv(tasks, env_lib.EnvConfig(image_size=(a.image_size,) * 2, render=False))
-    rcfg = render_lib.RenderConfig(height=a.image_size, width=a.image_size, shadows=a.variant != "no_shadows",
-                                   hits="fused" if a.variant == "no_shadows" else a.variant)
+    rcfg = render_lib.RenderConfig(height=a.image_size, width=a.image_size, shadows=a.variant == "shadows")
     renderer = render_lib.Renderer(env.mj_model, rcfg)
     ids = [i % len(tasks) for i in range(a.batch)]
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), a.batch), env.task_batch(ids))

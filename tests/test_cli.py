@@ -55,3 +55,28 @@ def test_expert_sweep_refuses_a_table_of_other_states(tmp_path, capsys):
     assert exit_.value.code == 2
     assert capsys.readouterr().err == f"error: {out}: states: 10 there, --states 2 here\n"
     assert out.read_text() == '{"states": 10, "seed": 0, "scenes": {}}'  # nothing written
+
+
+def test_check_deps_names_each_missing_dependency_and_fails_only_on_required_ones(tmp_path, capsys):
+    from experiments import check_deps
+
+    pyproject = tmp_path / "pyproject.toml"
+    pyproject.write_text('[project]\nname = "x"\ndependencies = ["numpy>=2.0", "no-such-dist-a==1.0", '
+                         '"no_such_dist_b>=2 ; python_version >= \'3.11\'"]\n')
+    assert check_deps.main(["--pyproject", str(pyproject)]) == 1
+    assert capsys.readouterr().out.splitlines() == [
+        "missing: no-such-dist-a (no-such-dist-a==1.0)",
+        "missing: no_such_dist_b (no_such_dist_b>=2 ; python_version >= '3.11')"]
+    assert check_deps.main(["--pyproject", str(pyproject), "--optional", "no-such-dist-a", "no-such-dist-b"]) == 0
+    assert capsys.readouterr().out.splitlines()[0] == "missing: no-such-dist-a (no-such-dist-a==1.0) optional"
+    assert check_deps.main([]) == 0 and capsys.readouterr().out == ""  # this project's own environment
+
+
+def test_check_deps_refuses_an_unreadable_pyproject_in_one_line(tmp_path, capsys):
+    from experiments import check_deps
+
+    (tmp_path / "pyproject.toml").write_text("[project\n")
+    with pytest.raises(SystemExit) as exit_:
+        check_deps.main(["--pyproject", str(tmp_path / "pyproject.toml")])
+    err = capsys.readouterr().err.splitlines()
+    assert exit_.value.code == 2 and len(err) == 1 and "project.dependencies: cannot be read" in err[0], err

@@ -2,8 +2,6 @@
 (mj_multiRay: hit geom, distance and surface normal per pixel), MuJoCo's GL
 segmentation, and camera.project."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -256,17 +254,3 @@ def test_mesh_planes_merge_coplanar_faces_and_hull_nonconvex():
     verts = m2.mesh_vert[: m2.mesh_vertnum[0]]
     assert (verts @ planes[:, :3].T - planes[:, 3] <= 1e-5).all()
 
-
-@pytest.mark.parametrize("hits", ["materialized", "loop"])
-def test_every_nearest_hit_strategy_renders_the_same_images(scene, hits):
-    """RenderConfig.hits changes only how the compiled program finds the nearest hit, never the image."""
-    renderer = Renderer(scene["m"], dataclasses.replace(CONFIG, hits=hits), camera="front")
-    images = jax.tree.map(np.asarray, jax.jit(jax.vmap(renderer.render))(scene["data"]))
-    for key in ("rgb", "seg"):
-        np.testing.assert_array_equal(images[key], scene["images"][key], err_msg=key)
-    np.testing.assert_allclose(images["depth"], scene["images"]["depth"], rtol=0, atol=1e-6)
-
-
-def test_unknown_hit_strategy_rejected():
-    with pytest.raises(ValueError, match="hits"):
-        RenderConfig(hits="fast")

@@ -36,7 +36,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import warnings
-from typing import Any, Callable, Literal
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -70,17 +70,6 @@ class RenderConfig:
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)  # RGB in [0, 1]
     geom_groups: tuple[int, ...] = (0, 1, 2)  # visible geom groups (MuJoCo's default)
     max_depth: float = 10.0  # hits beyond this are misses; background depth value
-    # How each geom type's nearest hit is found (same images either way; experiments/render_compile.py
-    # measures their compile and run times). fused: the (pixels x geoms) distances fused into one
-    # variadic (min, argmin) reduction, never stored; on GPU that fusion is the renderer's slowest kernel
-    # to compile. materialized: those distances written to memory first (an optimization barrier), then
-    # reduced. loop: a lax.scan over the type's geoms keeping the running nearest hit (one geom's
-    # intersection maths in the compiled program, whatever the number of geoms).
-    hits: Literal["fused", "materialized", "loop"] = "fused"
-
-    def __post_init__(self):
-        if self.hits not in ("fused", "materialized", "loop"):
-            raise ValueError(f"hits must be fused, materialized or loop, got {self.hits!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -369,20 +358,6 @@ def _normal_local(gtype: int, p: Vec, size: Array) -> Vec:
     raise AssertionError(gtype)
 
 
-def _type_t(gtype: int, o: Vec, d: Vec, pos: Array, mat: Array, size: Array, planes: Array | None,
-            want_face: bool) -> tuple[Array, Array | None]:
-    """Entry distances (P, G) of G geoms of one type at poses ``pos`` (G, 3), ``mat`` (G, 3, 3), and the
-    entering face for meshes (``planes`` (G, F, 4): local face planes; else None)."""
-    if gtype == _T.mjGEOM_MESH:
-        n_l = tuple(planes[..., j] for j in range(3))
-        n_w = _to_world(n_l, mat[:, None])  # elementwise, not a (TF32) dot
-        c_w = planes[..., 3] + _dot(n_w, tuple(pos[:, None, j] for j in range(3)))
-        return _hit_mesh_world(o, d, jnp.stack([*n_w, c_w], axis=-1), want_face)
-    o_l = _to_local(o, pos, mat, is_point=True)
-    d_l = _to_local(d, pos, mat, is_point=False)
-    return _HIT[gtype](o_l, d_l, size), None
-
-
 def _nearest(t: Array, *payloads: Array) -> tuple[Array, ...]:
     """(min, argmin, payloads at argmin) over the last axis in one variadic reduction.
 
@@ -509,55 +484,27 @@ class Renderer:
 
     def _group_t(self, grp: _GeomGroup, o: Vec, d: Vec, xpos: Array, xmat: Array, want_face: bool = False):
         """Entry distances (P, G) of one type group, and the entering face for meshes (else None)."""
-        planes = jnp.asarray(grp.planes) if grp.type == _T.mjGEOM_MESH else None
-        t, face = _type_t(grp.type, o, d, xpos[grp.ids], xmat[grp.ids], jnp.asarray(grp.size), planes, want_face)
-        if self.config.hits == "materialized":
-            return lax.optimization_barrier((t, face))
-        return t, face
-
-    def _group_scan(self, grp: _GeomGroup, o: Vec, d: Vec, xpos: Array, xmat: Array, update: Callable, init,
-                    want_face: bool = False):
-        """``carry = update(carry, k, t_k, face_k)`` for the group's geoms k = 0, 1, ... in one ``lax.scan``;
-        ``t_k`` (P,) is geom k's entry distance, ``face_k`` its entering face (meshes, ``want_face``) or None."""
-        mesh = grp.type == _T.mjGEOM_MESH
-        xs = (jnp.arange(len(grp.ids), dtype=jnp.int32), xpos[grp.ids], xmat[grp.ids], jnp.asarray(grp.size),
-              jnp.asarray(grp.planes) if mesh else jnp.zeros((len(grp.ids),), jnp.float32))
-
-        def body(carry, x):
-            k, pos, mat, size, planes = x
-            t, face = _type_t(grp.type, o, d, pos[None], mat[None], size[None], planes[None] if mesh else None,
-                              want_face and mesh)
-            return update(carry, k, t[..., 0], None if face is None else face[..., 0]), None
-
-        return lax.scan(body, init, xs)[0]
-
-    def _group_nearest(self, grp: _GeomGroup, o: Vec, d: Vec, xpos: Array, xmat: Array):
-        """Per pixel: the group's nearest entry distance, the index of its geom in the group (the lowest on
-        a tie) and, for meshes, that geom's entering face (else None)."""
-        mesh = grp.type == _T.mjGEOM_MESH
-        if self.config.hits != "loop":
-            t_g, face = self._group_t(grp, o, d, xpos, xmat, want_face=True)
-            return _nearest(t_g) + (None,) if face is None else _nearest(t_g, face)
-
-        def nearer(carry, k, t, face):
-            best_t, best_i, best_face = carry
-            take = t < best_t  # ascending k: an equal distance keeps the lower index, as _nearest does
-            return (jnp.where(take, t, best_t), jnp.where(take, k, best_i),
-                    jnp.where(take, face, best_face) if mesh else best_face)
-
-        n_pix = d[0].shape[0]
-        init = (jnp.full((n_pix,), _INF), jnp.zeros((n_pix,), jnp.int32), jnp.zeros((n_pix,), jnp.int32))
-        t, i, face = self._group_scan(grp, o, d, xpos, xmat, nearer, init, want_face=True)
-        return t, i, face if mesh else None
+        pos, mat = xpos[grp.ids], xmat[grp.ids]
+        if grp.type == _T.mjGEOM_MESH:
+            planes = jnp.asarray(grp.planes)
+            n_l = tuple(planes[..., j] for j in range(3))
+            n_w = _to_world(n_l, mat[:, None])  # elementwise, not a (TF32) dot
+            c_w = planes[..., 3] + _dot(n_w, tuple(pos[:, None, j] for j in range(3)))
+            return _hit_mesh_world(o, d, jnp.stack([*n_w, c_w], axis=-1), want_face)
+        o_l = _to_local(o, pos, mat, is_point=True)
+        d_l = _to_local(d, pos, mat, is_point=False)
+        return _HIT[grp.type](o_l, d_l, jnp.asarray(grp.size)), None
 
     def _primary(self, o: Vec, d: Vec, xpos: Array, xmat: Array, max_depth: float):
         """Nearest hit per pixel: distance, hit flag, geom id (-1 none), world normal."""
         ts, gids = [], []
         mesh_face = None  # entering face of the nearest mesh, per pixel
         for grp in self._groups:
-            t_k, i_k, face = self._group_nearest(grp, o, d, xpos, xmat)
-            if face is not None:
-                mesh_face = face
+            t_g, face = self._group_t(grp, o, d, xpos, xmat, want_face=True)
+            if face is None:
+                t_k, i_k = _nearest(t_g)
+            else:
+                t_k, i_k, mesh_face = _nearest(t_g, face)
             ts.append(t_k)
             gids.append(jnp.asarray(grp.ids)[i_k])
         kind = jnp.argmin(jnp.stack(ts), axis=0)
@@ -594,9 +541,6 @@ class Renderer:
         d = tuple(jnp.float32(c) for c in to_light)
         blocked = jnp.zeros(start[0].shape, bool)
         for grp in self._groups:
-            if self.config.hits == "loop":
-                blocked = self._group_scan(grp, o, d, xpos, xmat, lambda b, k, t, f: b | (t < max_depth), blocked)
-            else:
-                t, _ = self._group_t(grp, o, d, xpos, xmat)
-                blocked = blocked | jnp.any(t < max_depth, axis=-1)
+            t, _ = self._group_t(grp, o, d, xpos, xmat)
+            blocked = blocked | jnp.any(t < max_depth, axis=-1)
         return blocked
