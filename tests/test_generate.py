@@ -1,6 +1,8 @@
 """Expert demonstrations -> LIBERO-schema files, read back by the reader; data it did not write is kept."""
 
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -119,3 +121,65 @@ def test_its_own_unfinished_file_is_generated_again_with_a_message(generated):
     assert report["tasks"][TASKS[0]]["regenerated"].startswith(f"{path}: ")
     assert "regenerated" not in report["tasks"][TASKS[1]]  # it had no file
     assert generate.is_complete(path)
+
+
+# ----------------------------------------------------------------------------- one render program for the session
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+HW = (16, 16)
+
+
+def test_generator_and_evaluator_render_through_one_frame_renderer():
+    """Same scene, size and shadows: the generator's env and the evaluator's share one jitted render program."""
+    from sva_jax.eval import harness
+    from sva_jax.sim import render as render_lib
+    from sva_jax.suite import scenes
+
+    tasks = get_suite("tiny")
+    cfg = generate.GenerateConfig(suite="tiny", image_size=HW[0])
+    for scene_tasks in scenes(tasks).values():
+        ours = generate.demo_env(scene_tasks, cfg).frame_renderer()
+        theirs = harness.scene_env(tuple(scene_tasks), HW, True).frame_renderer()
+        assert ours is theirs and ours.program is theirs.program
+        assert isinstance(ours, render_lib.FrameRenderer) and ours.image_shape == (*HW, 3)
+    other = harness.scene_env(tuple(tasks), HW, False).frame_renderer()  # no shadows: another program
+    assert other is not ours
+
+
+_COMPILE_RENDER = """
+import sys
+from sva_jax import runtime
+runtime.configure()
+import jax
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # at 16 px the CPU may compile it in < 1 s
+from sva_jax.data import generate
+from sva_jax.eval import harness
+from sva_jax.suite import get_suite, scenes
+(tasks,) = scenes(get_suite("tiny")).values()
+if sys.argv[1] == "generator":
+    env = generate.demo_env(tasks, generate.GenerateConfig(suite="tiny", image_size=16))
+else:
+    env = harness.scene_env(tuple(tasks), (16, 16), True)
+env.frame_renderer().compile()
+"""
+
+
+def test_evaluator_loads_the_generators_render_program_from_the_persistent_cache(tmp_path):
+    """Across processes (a session's data generation, then its evaluation) the render program is one cache entry."""
+    cache = tmp_path / "cache"
+
+    def compile_in_a_new_process(who):
+        env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(cache),
+                   JAX_LOG_COMPILES="1", PYTHONPATH=REPO)
+        env.pop("SVA_JAX_CACHE", None)
+        proc = subprocess.run([sys.executable, "-c", _COMPILE_RENDER, who], capture_output=True, text=True, env=env,
+                              cwd=REPO, timeout=600)
+        assert proc.returncode == 0, proc.stderr
+        return proc.stderr
+
+    renders = lambda: sorted(p.name for p in cache.iterdir() if p.name.startswith("jit_render_frames-"))
+    compile_in_a_new_process("generator")
+    assert len(renders()) == 1
+    log = compile_in_a_new_process("evaluator")
+    assert "Persistent compilation cache hit for 'jit_render_frames'" in log
+    assert len(renders()) == 1  # loaded, not compiled into a second entry

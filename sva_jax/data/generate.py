@@ -6,8 +6,11 @@
 Every task of a scene runs in one vectorized MJX batch (worlds = tasks x
 demos, in chunks of ``--batch`` worlds); an episode is cut at the step where
 its goal first holds, and failed episodes are dropped and counted, never
-written. Files are written atomically; rerunning skips tasks whose file is
-complete, so an interrupted run resumes where it stopped.
+written. The rollout records poses, not images: the kept episodes' frames are
+rendered afterwards by the env's frame renderer (``sim.render.FrameRenderer``),
+the one compiled render program the evaluator uses too. Files are written
+atomically; rerunning skips tasks whose file is complete, so an interrupted
+run resumes where it stopped.
 
 Data the generator did not write is never replaced. A folder the generator
 creates (absent or empty when it starts) gets a manifest, ``sva_generate.json``,
@@ -44,7 +47,9 @@ from sva_jax.sim import env as env_lib
 from sva_jax.sim import expert as expert_lib
 from sva_jax.sim import rollout
 from sva_jax.sim import scene as scene_lib
+from sva_jax.sim.render import FrameRenderer, Poses
 from sva_jax.suite import get_suite, scenes
+from sva_jax.suite.task import Task
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,22 +167,41 @@ def _pending(out: str, names: Sequence[str], files: dict | None,
     return todo
 
 
-def _episodes_from(traj: dict, final, k: int, robot: bool = True) -> hdf5.DemoArrays | None:
-    """World ``k`` of a recorded batch, cut at its first success; None if it failed. Without ``robot``
-    (another embodiment's video) the actions and the joint and gripper states are left out."""
-    if not bool(final.success[k]):
-        return None
-    active = np.asarray(traj["active"][:, k])
-    length = int(active.sum())  # steps taken before the world froze (it freezes once done)
+def _episode_length(traj: dict, k: int) -> int:
+    """Steps world ``k`` of a recorded batch took before it froze (it freezes once done)."""
+    return int(np.asarray(traj["active"][:, k]).sum())
+
+
+def _render_episodes(frames: FrameRenderer, traj: dict, worlds: Sequence[int]) -> list[np.ndarray]:
+    """The agentview frames (T, H, W, 3) of these worlds' episodes, rendered from their recorded poses in one
+    call of the env's frame renderer (the program the evaluator renders with too)."""
+    lengths = [_episode_length(traj, k) for k in worlds]
+    if not worlds:
+        return []
+    poses = Poses(*(np.concatenate([x[:n, k] for n, k in zip(lengths, worlds)]) for x in traj["poses"]))
+    images = frames.render(poses)
+    return np.split(images, np.cumsum(lengths)[:-1])
+
+
+def _episode_from(traj: dict, k: int, images: np.ndarray, robot: bool = True) -> hdf5.DemoArrays:
+    """World ``k`` of a recorded batch, cut at its first success, with its rendered ``images``. Without
+    ``robot`` (another embodiment's video) the actions and the joint and gripper states are left out."""
+    length = len(images)
     obs = {key: np.asarray(v[:length, k]) for key, v in traj["obs"].items()}
     only_robot = lambda x: x if robot else None
     return hdf5.DemoArrays(
-        images=obs["agentview_rgb"], ee_pos=obs["ee_pos"], actions=only_robot(np.asarray(traj["actions"][:length, k])),
+        images=images, ee_pos=obs["ee_pos"], actions=only_robot(np.asarray(traj["actions"][:length, k])),
         ee_ori=obs["ee_ori"], gripper_states=only_robot(obs["gripper_states"]),
         joint_states=only_robot(obs["joint_states"]), states=np.asarray(traj["states"][:length, k], np.float64),
         rewards=np.asarray(traj["rewards"][:length, k]), dones=np.asarray(traj["dones"][:length, k]),
         ee_pixel=obs["ee_pixel"],
     )
+
+
+def demo_env(scene_tasks: Sequence[Task], cfg: GenerateConfig) -> env_lib.TabletopEnv:
+    """The env a scene's demos are generated in (its frame renderer is the evaluator's, for the robot)."""
+    return env_lib.TabletopEnv(scene_tasks, env_lib.EnvConfig(image_size=(cfg.image_size,) * 2,
+                                                              embodiment=cfg.embodiment))
 
 
 def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> dict:
@@ -214,8 +238,8 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
                 report["tasks"][t.name] = {"skipped": "complete file exists"}
         if not todo:
             continue
-        env = env_lib.TabletopEnv(scene_tasks, env_lib.EnvConfig(image_size=(cfg.image_size,) * 2, image_obs=True,
-                                                                 embodiment=cfg.embodiment))
+        env = demo_env(scene_tasks, cfg)
+        frames = env.frame_renderer()
         max_steps = cfg.max_steps or max(t.max_steps for t in todo)
 
         @jax.jit
@@ -243,16 +267,20 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
                 key, sub = jax.random.split(key)
                 final, traj = run(jax.random.split(sub, len(ids_p)), env.task_batch(ids_p), expert_lib.plan_batch(env, ids_p))
                 final, traj = jax.device_get((final, traj))
+                keep = []  # worlds of this batch whose episode is kept: only their frames are rendered
+                wanted = {n: cfg.demos - len(kept[n]) for n in kept}
                 for k, tid in enumerate(ids):
                     name = env.tasks[tid].name
-                    if len(kept[name]) >= cfg.demos:
+                    if wanted[name] <= 0:
                         continue
-                    ep = _episodes_from(traj, final, k, robot)
-                    if ep is None:
-                        failed[name] += 1
+                    if bool(final.success[k]):
+                        keep.append(k)
+                        wanted[name] -= 1
                     else:
-                        kept[name].append(ep)
-                        bar.update(1)
+                        failed[name] += 1
+                for k, images in zip(keep, _render_episodes(frames, traj, keep)):
+                    kept[env.tasks[ids[k]].name].append(_episode_from(traj, k, images, robot))
+                    bar.update(1)
         bar.close()
         for t in todo:
             eps = kept[t.name]

@@ -5,17 +5,20 @@ batch; tasks are data (``env.task_batch``), so one compiled replanning step
 serves them all. A replanning step is one jitted function: read the frame
 history, let the policy plan an action chunk, run ``execute_steps`` control
 steps (the policy's ``control`` may override each action, as the expert
-does), render what the next plan and the sampled videos need. Python
-iterates it under a tqdm bar and stops when every world is done (done worlds
-freeze in ``env.step``).
+does), return the poses of what the next plan and the sampled videos need.
+Python iterates it under a tqdm bar, renders those poses with the env's
+frame renderer (``sim.render.FrameRenderer``: one compiled render program
+of one chunk shape, the one data generation uses, so a machine compiles it
+once) and stops when every world is done (done worlds freeze in ``env.step``).
 
 Frames. The policy wants ``history`` frames ``stride`` steps apart, ending at
 the current step. Replanning happens every ``E = execute_steps`` steps, so
 only steps that are multiples of ``g = gcd(E, stride)`` can ever be history
 frames: every world is rendered every ``g`` steps into a ring of
 ``(history - 1) * stride / g + 1`` frames, pre-filled with the first frame
-(the repeated pre-start frames, flagged False in ``history_mask``). The
-worlds sampled for videos are also rendered every step.
+(the repeated pre-start frames, flagged False in ``history_mask``), kept
+on the host; each replanning step is given the ring's history frames. The
+worlds sampled for videos are also rendered at every step they are active.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from sva_jax.eval.config import EvalConfig
 from sva_jax.eval.episodes import Episode, EvalInputError
 from sva_jax.eval.policy import EvalPolicy, PlanInput, as_eval_policy
 from sva_jax.sim import env as env_lib
+from sva_jax.sim.render import FrameRenderer, Poses
 from sva_jax.suite import get_suite, scenes
 from sva_jax.suite.task import Task
 
@@ -89,14 +93,14 @@ def scene_env(tasks: tuple[Task, ...], image_hw: tuple[int, int], shadows: bool 
 
 @functools.lru_cache(maxsize=8)
 def _start_fn(env: env_lib.TabletopEnv):
-    """Jitted reset_to + first render (shared by every policy evaluated in this env)."""
+    """Jitted reset_to (shared by every policy evaluated in this env); its frames come from the frame renderer."""
+    return jax.jit(jax.vmap(env.reset_to))
 
-    @jax.jit
-    def start(qpos, task_batch):
-        state = jax.vmap(env.reset_to)(qpos, task_batch)
-        return state, jax.vmap(env.render)(state.data)
 
-    return start
+def start_worlds(env: env_lib.TabletopEnv, qpos: Array, task_batch) -> tuple[Any, np.ndarray]:
+    """The worlds' first states and frames (B, H, W, 3) uint8 on the host (the evaluator and the steering page)."""
+    state = _start_fn(env)(qpos, task_batch)
+    return state, env.frame_renderer().render(Poses.from_data(state.data))
 
 
 def initial_qpos(env: env_lib.TabletopEnv, episode: Episode, task_id: int) -> np.ndarray:
@@ -146,9 +150,8 @@ def _build_replan(env, policy: EvalPolicy, execute_steps: int, video_worlds: np.
     blocks = execute_steps // g
     has_video = len(video_worlds) > 0
 
-    def replan(loop, trace_img, lang, key):
-        state, ring_frames, carry, t = loop
-        history = ring_frames[:, positions]
+    def replan(loop, history, trace_img, lang, key):
+        state, carry, t = loop
         mask = jnp.broadcast_to((t - offsets) >= 0, history.shape[:2])
         obs = PlanInput(state=state, history=loader.images_to_float(history), history_mask=mask,
                         trace=trace_img, lang=lang)
@@ -160,22 +163,54 @@ def _build_replan(env, policy: EvalPolicy, execute_steps: int, video_worlds: np.
             new = jax.vmap(env.step)(st, action)
             out = {"ee_pixel": new.obs["ee_pixel"], "active": ~st.done}
             if has_video:
-                picked = jax.tree.map(lambda x: x[video_worlds], new.data)
-                out["video"] = jax.vmap(env.render)(picked)
+                out["video_poses"] = jax.tree.map(lambda x: x[video_worlds], Poses.from_data(new.data))
             return (new, pc), out
 
         def block(c, k):
             c, rec = jax.lax.scan(control_step, c, k * g + jnp.arange(g))
-            return c, (rec, jax.vmap(env.render)(c[0].data))
+            return c, (rec, Poses.from_data(c[0].data))
 
-        (state, carry), (rec, rendered) = jax.lax.scan(block, (state, carry), jnp.arange(blocks))
+        (state, carry), (rec, ring_poses) = jax.lax.scan(block, (state, carry), jnp.arange(blocks))
         rec = jax.tree.map(lambda x: x.reshape((execute_steps,) + x.shape[2:]), rec)
-        ring_frames = jnp.concatenate([ring_frames, jnp.swapaxes(rendered, 0, 1)], axis=1)[:, -ring:]
-        out = dict(rec, done=state.done, success=state.success, step=state.step)
-        return (state, ring_frames, carry, t + execute_steps), out
+        out = dict(rec, ring_poses=ring_poses, done=state.done, success=state.success, step=state.step)
+        return (state, carry, t + execute_steps), out
 
     # The loop carry is consumed by the next call: donate it so a long run reuses its buffers.
-    return jax.jit(replan, donate_argnums=(0,)), ring
+    return jax.jit(replan, donate_argnums=(0,)), _Ring(ring, positions)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Ring:
+    """The frame ring's length and where the policy's history frames sit in it (see the module docstring)."""
+
+    length: int
+    positions: np.ndarray
+
+    def start(self, frame0: np.ndarray) -> np.ndarray:
+        """(B, length, H, W, 3): every slot holds the first frame (the pre-start frames)."""
+        return np.repeat(frame0[:, None], self.length, axis=1)
+
+    def push(self, frames: np.ndarray, new: np.ndarray) -> np.ndarray:
+        """The ring after a replanning step's block-end frames ``new`` (B, blocks, H, W, 3)."""
+        return np.concatenate([frames, new], axis=1)[:, -self.length :]
+
+    def history(self, frames: np.ndarray) -> np.ndarray:
+        return frames[:, self.positions]
+
+
+def _render_replan(frames: FrameRenderer, out: dict, video_worlds: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """A replanning step's frames in one call of the frame renderer: the ring's block-end frames
+    (B, blocks, H, W, 3) and, per video world, the frames of the steps it was active in."""
+    ring_poses = out["ring_poses"]  # leaves (blocks, B, ...)
+    blocks, n = ring_poses.geom_xpos.shape[:2]
+    parts = [Poses(*(np.swapaxes(x, 0, 1).reshape((n * blocks,) + x.shape[2:]) for x in ring_poses))]
+    active = out["active"]
+    for k, v in enumerate(video_worlds):
+        parts.append(Poses(*(x[active[:, v], k] for x in out["video_poses"])))
+    rgb = frames.render(Poses(*(np.concatenate(leaves) for leaves in zip(*parts))))
+    counts = [len(p.geom_xpos) for p in parts]
+    ring_rgb, *video = np.split(rgb, np.cumsum(counts)[:-1])
+    return ring_rgb.reshape((n, blocks) + rgb.shape[1:]), video
 
 
 def _compile(fn, *args):
@@ -282,12 +317,15 @@ def _rollout_scene(policy: EvalPolicy, scene: _SceneInputs, cfg: EvalConfig) -> 
     env, n = scene.env, len(scene.members)
     key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), scene.index)
     qpos = jnp.asarray(scene.qpos)
+    frames = env.frame_renderer()
+    render_compile_s = frames.compile()  # once per process (and loaded from the persistent cache after that)
     start, start_compile_s = _compile(_start_fn(env), qpos, scene.task_batch)
-    state, frame0 = start(qpos, scene.task_batch)
+    state = start(qpos, scene.task_batch)
+    frame0 = frames.render(Poses.from_data(state.data))
     replan, ring = _make_replan(env, policy, cfg.execute_steps, scene.video_worlds)
-    ring_frames = jnp.broadcast_to(frame0[:, None], (n, ring) + frame0.shape[1:])
-    loop = (state, ring_frames, policy.init(env, scene.task_ids), jnp.int32(0))
-    replan, replan_compile_s = _compile(replan, loop, scene.trace_img, scene.lang, key)
+    ring_frames = ring.start(frame0)
+    loop = (state, policy.init(env, scene.task_ids), jnp.int32(0))
+    replan, replan_compile_s = _compile(replan, loop, ring.history(ring_frames), scene.trace_img, scene.lang, key)
     paths = [[p] for p in np.asarray(state.obs["ee_pixel"])]
     video = {int(v): [np.asarray(frame0[v])] for v in scene.video_worlds}
     limits = np.asarray(scene.task_batch.max_steps)
@@ -296,9 +334,11 @@ def _rollout_scene(policy: EvalPolicy, scene: _SceneInputs, cfg: EvalConfig) -> 
                desc=f"eval {scene.name} ({n} worlds)", disable=not cfg.progress)
     replans = 0
     for r in bar:
-        loop, out = replan(loop, scene.trace_img, scene.lang, jax.random.fold_in(key, r))
+        loop, out = replan(loop, ring.history(ring_frames), scene.trace_img, scene.lang, jax.random.fold_in(key, r))
         out = jax.device_get(out)
-        _append_steps(out, paths, video, scene.video_worlds)
+        new_frames, video_frames = _render_replan(frames, out, scene.video_worlds)
+        ring_frames = ring.push(ring_frames, new_frames)
+        _append_steps(out, paths, video, video_frames, scene.video_worlds)
         replans += 1
         bar.set_postfix(done=f"{int(out['done'].sum())}/{n}", success=int(out["success"].sum()))
         if out["done"].all():
@@ -308,17 +348,19 @@ def _rollout_scene(policy: EvalPolicy, scene: _SceneInputs, cfg: EvalConfig) -> 
         members=scene.members, success=np.asarray(out["success"], bool), steps=np.asarray(out["step"]),
         limits=limits, paths=[np.asarray(p, np.float32) for p in paths],
         frames={scene.members[v]: np.stack(f) for v, f in video.items()},
-        compile_s=start_compile_s + replan_compile_s, replans=replans)
+        compile_s=render_compile_s + start_compile_s + replan_compile_s, replans=replans)
 
 
-def _append_steps(out: dict, paths: list[list], video: dict[int, list], video_worlds: np.ndarray) -> None:
-    """Add a replanning step's executed steps (``out["active"]`` (E, B)) to the worlds' paths and videos."""
+def _append_steps(out: dict, paths: list[list], video: dict[int, list], video_frames: list[np.ndarray],
+                  video_worlds: np.ndarray) -> None:
+    """Add a replanning step's executed steps (``out["active"]`` (E, B)) to the worlds' paths, and the video
+    worlds' frames of those steps (``_render_replan``) to their videos."""
     active = out["active"]
     for b in range(len(paths)):
         if active[:, b].any():
             paths[b].extend(out["ee_pixel"][active[:, b], b])
-    for k, v in enumerate(video_worlds):
-        video[int(v)].extend(out["video"][active[:, v], k])
+    for v, f in zip(video_worlds, video_frames):
+        video[int(v)].extend(f)
 
 
 def _episode_results(episodes: Sequence[Episode], rollouts: Sequence[_SceneRollout],

@@ -37,7 +37,6 @@ Array = Any
 class EnvConfig:
     image_size: tuple[int, int] = (128, 128)  # (H, W) of the agentview observation
     render: bool = True  # build the renderer (env.render); False for physics-only batches
-    image_obs: bool = False  # also render agentview_rgb into every State.obs (else render on demand)
     physics: scene_lib.PhysicsConfig = scene_lib.PhysicsConfig()
     control: control_lib.ControlConfig = control_lib.ControlConfig()
     shadows: bool = True
@@ -219,16 +218,13 @@ class TabletopEnv:
     def observe(self, data) -> dict:
         pos, rot = control_lib.ee_pose(self.arm, data)
         pixel, _ = camera_lib.project(self.camera(data), pos)
-        obs = {
+        return {
             "ee_pos": pos,
             "ee_ori": geometry.mat_to_axis_angle(rot),
             "gripper_states": data.qpos[self.arm.finger_qpos_adr],
             "joint_states": data.qpos[self.arm.qpos_adr],
             "ee_pixel": pixel,
         }
-        if self.config.image_obs:
-            obs["agentview_rgb"] = self.render(data)
-        return obs
 
     def object_poses(self, data) -> Array:
         """(n_obj, 7) position and (w, x, y, z) quaternion of every object of the scene (parked ones too)."""
@@ -241,10 +237,22 @@ class TabletopEnv:
         return data.qpos[self._art_qadr]
 
     def render(self, data) -> Array:
-        """Agentview RGB (H, W, 3) uint8 of one world."""
+        """Agentview RGB (H, W, 3) uint8 of one world, inlined into the caller's program.
+
+        Frames of many worlds or steps go through :meth:`frame_renderer` instead (compiled once)."""
+        return self._renderer().render(data)["rgb"]
+
+    def frame_renderer(self):
+        """The chunked agentview renderer (``render_lib.FrameRenderer``: ``.render(poses) -> (N, H, W, 3)``
+        uint8), shared with every env of the same scene, image size and shadows, and so one compiled program."""
+        from sva_jax.sim import render as render_lib
+
+        return render_lib.frame_renderer(self._renderer())
+
+    def _renderer(self):
         if self.renderer is None:
             raise ValueError("this env was built with EnvConfig(render=False); it has no renderer")
-        return self.renderer.render(data)["rgb"]
+        return self.renderer
 
     def full_state(self, data) -> Array:
         """The flat simulator state stored in datasets: qpos, qvel, ctrl (restores an episode start)."""

@@ -21,6 +21,9 @@ Design:
   * Shading: ``colour * (ambient + diffuse * max(0, n.l) * lit)`` with one
     directional light and one hard shadow ray per pixel.
 
+Frames of many worlds go through :class:`FrameRenderer`: one jitted program of
+one fixed chunk of frames, fed from the host (see its docstring for why).
+
 Camera geometry (primary rays, depth axis) comes from :mod:`sva_jax.sim.camera`.
 Depth is the distance along the camera's viewing axis (MuJoCo's and
 ``camera.project``'s convention), not the ray length.
@@ -33,10 +36,15 @@ as in ``mj_ray``); heightfields and SDF geoms are not supported.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import functools
+import hashlib
+import threading
+import time
 import types
 import warnings
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -70,6 +78,22 @@ class RenderConfig:
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)  # RGB in [0, 1]
     geom_groups: tuple[int, ...] = (0, 1, 2)  # visible geom groups (MuJoCo's default)
     max_depth: float = 10.0  # hits beyond this are misses; background depth value
+
+
+class Poses(NamedTuple):
+    """Everything a render reads from ``mjx.Data``: geom and camera poses (leading axes: worlds / steps).
+
+    Small (12 floats per geom and camera), so rollouts record these instead of images.
+    """
+
+    geom_xpos: Array  # (..., ngeom, 3)
+    geom_xmat: Array  # (..., ngeom, 3, 3)
+    cam_xpos: Array  # (..., ncam, 3)
+    cam_xmat: Array  # (..., ncam, 3, 3)
+
+    @classmethod
+    def from_data(cls, data) -> "Poses":
+        return cls(data.geom_xpos, data.geom_xmat, data.cam_xpos, data.cam_xmat)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -400,6 +424,7 @@ class Renderer:
             if not 0 <= camera < mj_model.ncam:
                 raise ValueError(f"camera id {camera} out of range (ncam={mj_model.ncam})")
             self.camera_id = int(camera)
+        self._num_geoms, self._num_cams = int(mj_model.ngeom), int(mj_model.ncam)
         self._cam_model = types.SimpleNamespace(cam_fovy=np.asarray(mj_model.cam_fovy, np.float32))  # what from_mjx reads
         self._groups, self._colours = _build_groups(mj_model, tuple(config.geom_groups))
         # per-geom tables for the winner's normal (index = geom id)
@@ -420,6 +445,23 @@ class Renderer:
         if not self._groups:
             return np.zeros((0,), np.int32)
         return np.sort(np.concatenate([g.ids for g in self._groups]))
+
+    @functools.cached_property
+    def fingerprint(self) -> str:
+        """Digest of every constant the render program closes over: equal digests, the same program."""
+        h = hashlib.sha256()
+        _feed(h, vars(self))  # all attributes, so a constant added later is covered too
+        return h.hexdigest()
+
+    def pose_spec(self, batch: int) -> Poses:
+        """Shapes and dtypes of ``batch`` worlds' poses as the compiled frame program takes them."""
+        f32 = jnp.float32
+        return Poses(
+            geom_xpos=jax.ShapeDtypeStruct((batch, self._num_geoms, 3), f32),
+            geom_xmat=jax.ShapeDtypeStruct((batch, self._num_geoms, 3, 3), f32),
+            cam_xpos=jax.ShapeDtypeStruct((batch, self._num_cams, 3), f32),
+            cam_xmat=jax.ShapeDtypeStruct((batch, self._num_cams, 3, 3), f32),
+        )
 
     def camera(self, data) -> Camera:
         """The configured camera at the pose in ``data``."""
@@ -544,3 +586,131 @@ class Renderer:
             t, _ = self._group_t(grp, o, d, xpos, xmat)
             blocked = blocked | jnp.any(t < max_depth, axis=-1)
         return blocked
+
+
+def _feed(h, x) -> None:
+    """Hash a renderer constant: arrays by dtype, shape and bytes; containers and dataclasses by their parts."""
+    if isinstance(x, np.ndarray):
+        h.update(f"{x.dtype}{x.shape}".encode())
+        h.update(np.ascontiguousarray(x).tobytes())
+    elif isinstance(x, dict):
+        for k in sorted(x):
+            h.update(repr(k).encode())
+            _feed(h, x[k])
+    elif isinstance(x, (list, tuple)):
+        h.update(f"{type(x).__name__}{len(x)}".encode())
+        for y in x:
+            _feed(h, y)
+    elif dataclasses.is_dataclass(x):
+        _feed(h, {f.name: getattr(x, f.name) for f in dataclasses.fields(x)})
+    elif isinstance(x, types.SimpleNamespace):
+        _feed(h, vars(x))
+    else:
+        h.update(repr(x).encode())
+
+
+# ----------------------------------------------------------------------------
+# Chunked rendering of many frames
+# ----------------------------------------------------------------------------
+
+# Frames per call of the compiled frame program (part of the program, so one constant per backend, never
+# the caller's batch). GPU: on the H100 batches of 90 and 256 render at the same rate (48.9k / 49.3k frames/s
+# at 128x128), so throughput is flat well before that; 64 frames (1 M primary rays, ~60 per CUDA core) should
+# be on that plateau (not measured), and a call's padding (< 64 frames) is small next to a 90-world ring or a
+# data batch's thousands of frames. CPU: the cost grows with the frames (no parallelism left to fill), so a
+# small chunk keeps padding cheap where few frames are rendered at a time (the steering page's one world).
+FRAME_CHUNK = {"gpu": 64, "cpu": 8}
+
+
+def frame_chunk(backend: str | None = None) -> int:
+    """The chunk of :data:`FRAME_CHUNK` for ``backend`` (default: JAX's default backend)."""
+    backend = backend or jax.default_backend()
+    return FRAME_CHUNK["cpu" if backend == "cpu" else "gpu"]
+
+
+class FrameRenderer:
+    """RGB frames of any number of worlds' :class:`Poses` through ONE compiled program of one shape.
+
+    The render program is the slowest thing to compile on a GPU (minutes for one fused module). Inlined
+    into each jitted caller (a rollout, a reset, a replanning step) it was compiled once per caller and
+    batch shape; here it is one jitted function of a fixed chunk of ``chunk`` frames, called from a host
+    loop (the last chunk padded with copies of the last pose). Every frame of a session - data generation's,
+    the evaluator's start, history and video frames - goes through it, so a machine compiles it once:
+    later processes load it from JAX's persistent compilation cache (same scene, size and render config:
+    the same program). Get the shared instance with :func:`frame_renderer`.
+    """
+
+    def __init__(self, renderer: Renderer, chunk: int | None = None):
+        self.chunk = int(chunk or frame_chunk())
+        self.image_shape = (renderer.config.height, renderer.config.width, 3)
+
+        def render_frames(poses: Poses) -> Array:  # a named program: jit(render_frames) in compile logs
+            return jax.vmap(lambda p: renderer.render(p)["rgb"])(poses)
+
+        self.program = jax.jit(render_frames)
+        self._spec = renderer.pose_spec(self.chunk)
+        self._executable = None
+        self._lock = threading.Lock()  # the steering page renders from request and worker threads
+
+    def compile(self) -> float:
+        """Compile the chunk program ahead of time if not done yet; seconds it took (0.0: already compiled).
+
+        A persistent-cache hit is a load: it shows up as the few seconds it takes."""
+        with self._lock:
+            if self._executable is not None:
+                return 0.0
+            t = time.perf_counter()
+            self._executable = self.program.lower(self._spec).compile()
+            return time.perf_counter() - t
+
+    def render(self, poses: Poses) -> np.ndarray:
+        """(N, H, W, 3) uint8 frames on the host of poses with a leading axis of N (host or device arrays).
+
+        At most two chunks are on the device at once (one rendering while the previous one is copied back),
+        so memory does not grow with the number of frames."""
+        poses = Poses(*(np.asarray(x, np.float32) for x in poses))
+        n = poses.geom_xpos.shape[0]
+        out = np.empty((n, *self.image_shape), np.uint8)
+        self.compile()
+        previous = None
+        for lo in range(0, n, self.chunk):
+            part = Poses(*(_pad_rows(x[lo : lo + self.chunk], self.chunk) for x in poses))
+            current = (lo, self._executable(part))
+            if previous is not None:
+                _copy_chunk(out, *previous)
+            previous = current
+        if previous is not None:
+            _copy_chunk(out, *previous)
+        return out
+
+
+def _pad_rows(x: np.ndarray, rows: int) -> np.ndarray:
+    """``x`` grown to ``rows`` rows with copies of its last row (a real pose: the padding renders normally)."""
+    if len(x) == rows:
+        return x
+    return np.concatenate([x, np.repeat(x[-1:], rows - len(x), axis=0)])
+
+
+def _copy_chunk(out: np.ndarray, lo: int, frames: Array) -> None:
+    """Frames of one chunk into ``out`` from row ``lo`` on (a padded last chunk keeps only its real rows)."""
+    k = min(len(frames), len(out) - lo)
+    out[lo : lo + k] = np.asarray(frames)[:k]
+
+
+_FRAME_RENDERERS: collections.OrderedDict[tuple[str, int], FrameRenderer] = collections.OrderedDict()
+_FRAME_RENDERERS_MAX = 16
+_FRAME_RENDERERS_LOCK = threading.Lock()
+
+
+def frame_renderer(renderer: Renderer, chunk: int | None = None) -> FrameRenderer:
+    """The process's :class:`FrameRenderer` for what ``renderer`` draws: renderers with equal constants
+    (the generator's env and the evaluator's of one scene) share one jitted function and executable."""
+    key = (renderer.fingerprint, int(chunk or frame_chunk()))
+    with _FRAME_RENDERERS_LOCK:
+        found = _FRAME_RENDERERS.get(key)
+        if found is None:
+            found = _FRAME_RENDERERS[key] = FrameRenderer(renderer, key[1])
+            if len(_FRAME_RENDERERS) > _FRAME_RENDERERS_MAX:
+                _FRAME_RENDERERS.popitem(last=False)
+        _FRAME_RENDERERS.move_to_end(key)
+        return found

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from sva_jax.sim import expert as expert_lib
+from sva_jax.sim.render import Poses
 
 Array = Any
 ExpertCarry = tuple[expert_lib.Plan, expert_lib.ExpertState]  # batched over worlds
@@ -38,8 +39,10 @@ def scan_expert(env, state, plans, num_steps: int, record: bool = True):
     """Run the expert for ``num_steps`` control steps from a batched ``state``.
 
     Returns the final (state, expert state) and, with ``record``, the per-step
-    trajectory: the observation the action was chosen from, the action, the
-    reward and done flag after it, and the flat simulator state before it.
+    trajectory: the observation the action was chosen from and the poses to
+    render its frame from (``render.Poses``: images are rendered afterwards,
+    by the env's frame renderer), the action, the reward and done flag after
+    it, and the flat simulator state before it.
     """
 
     def body(loop, _):
@@ -48,7 +51,7 @@ def scan_expert(env, state, plans, num_steps: int, record: bool = True):
         st2 = jax.vmap(env.step)(st, action)
         out = None
         if record:
-            out = dict(obs=st.obs, actions=action, rewards=st2.reward, dones=st2.done,
+            out = dict(obs=st.obs, poses=Poses.from_data(st.data), actions=action, rewards=st2.reward, dones=st2.done,
                        states=jax.vmap(env.full_state)(st.data), active=~st.done)
         return (carry, st2), out
 

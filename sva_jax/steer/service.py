@@ -173,8 +173,8 @@ class SteerService:
         env = self._env(episode.task)
         task_id = env.task_index(episode.task)
         qpos = harness.initial_qpos(env, episode, task_id)
-        state, frames = harness._start_fn(env)(jnp.asarray(qpos[None]), env.task_batch([task_id]))
-        return np.asarray(frames[0], np.uint8), np.asarray(state.obs["ee_pixel"][0], np.float32)
+        state, frames = harness.start_worlds(env, jnp.asarray(qpos[None]), env.task_batch([task_id]))
+        return frames[0], np.asarray(state.obs["ee_pixel"][0], np.float32)
 
     def first_frame(self, task: str, seed: int) -> dict:
         """The agentview image a trace is drawn on (PNG data URL) and the gripper's pixel in it."""
