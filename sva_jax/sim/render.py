@@ -92,7 +92,7 @@ class Poses(NamedTuple):
     cam_xmat: Array  # (..., ncam, 3, 3)
 
     @classmethod
-    def from_data(cls, data) -> "Poses":
+    def from_data(cls, data) -> Poses:
         return cls(data.geom_xpos, data.geom_xmat, data.cam_xpos, data.cam_xmat)
 
 
