@@ -1,38 +1,44 @@
-"""Compile time of the renderer's batched program from an empty cache, per RenderConfig variant.
+"""Compile time of the renderer's program (``sim.render.FrameRenderer``'s chunk) from an empty cache,
+with and without shadows, and the frames/s it renders a batch of worlds at.
 
     python -m experiments.render_compile --variant shadows --out experiments/results/render_compile.json
     python -m experiments.render_compile --variant no_shadows --out ...
 
 One variant per process (JAX's persistent cache is turned off here), so every compile starts cold.
-Appends {variant, device, batch, image_size, compile_s, frames_per_s} to the JSON list at --out.
+Appends {variant, device, batch, chunk, image_size, compile_s, frames_per_s} to the JSON list at --out.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import time
 from typing import Literal
 
-import tyro
+from collections.abc import Sequence
+
+from sva_jax import cli
 
 
 @dataclasses.dataclass(frozen=True)
 class Args:
     variant: Literal["shadows", "no_shadows"] = "shadows"  # with or without the shadow rays
-    batch: int = 90  # the held-out evaluation's batch (6 tasks x 5 traces x 3 seeds)
+    batch: int = 90  # worlds rendered (the held-out evaluation's 6 tasks x 5 traces x 3 seeds)
+    chunk: int | None = None  # frames per call of the compiled program (default: render.frame_chunk(), what ships)
     image_size: int = 128
     out: str | None = None
 
 
-def main(a: Args) -> dict:
+def main(argv: Sequence[str] | None = None) -> dict:
+    a = cli.parse(Args, argv, prog="python -m experiments.render_compile")
     os.environ["SVA_JAX_CACHE"] = "0"
     from sva_jax import runtime
 
     runtime.configure()
     import jax
-    import jax.numpy as jnp
+    import numpy as np
 
     from sva_jax.sim import env as env_lib
     from sva_jax.sim import render as render_lib
@@ -44,26 +50,26 @@ def main(a: Args) -> dict:
     renderer = render_lib.Renderer(env.mj_model, rcfg)
     ids = [i % len(tasks) for i in range(a.batch)]
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), a.batch), env.task_batch(ids))
-    fn = jax.jit(jax.vmap(lambda d: renderer.render(d)["rgb"]))
-    t = time.perf_counter()
-    compiled = fn.lower(state.data).compile()
-    compile_s = time.perf_counter() - t
-    jax.block_until_ready(compiled(state.data))
+    poses = render_lib.Poses.from_data(state.data)
+    frames = render_lib.FrameRenderer(renderer, a.chunk)  # the program every session renders through
+    compile_s = frames.compile()
+    frames.render(poses)
     t = time.perf_counter()
     for _ in range(5):
-        img = compiled(state.data)
-    jax.block_until_ready(img)
+        img = frames.render(poses)
     fps = 5 * a.batch / (time.perf_counter() - t)
     row = {"variant": a.variant, "device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
-           "batch": a.batch, "image_size": a.image_size, "compile_s": compile_s, "frames_per_s": fps,
-           "checksum": int(jnp.sum(img.astype(jnp.int32)))}
+           "batch": a.batch, "chunk": frames.chunk, "image_size": a.image_size, "compile_s": compile_s,
+           "frames_per_s": fps, "checksum": int(img.astype(np.int64).sum())}
     print(json.dumps(row), flush=True)
     if a.out:
-        rows = json.load(open(a.out)) if os.path.exists(a.out) else []
-        with open(a.out, "w") as f:
-            json.dump(rows + [row], f, indent=1)
+        from sva_jax import io
+
+        with open(a.out) if os.path.exists(a.out) else contextlib.nullcontext() as f:
+            rows = json.load(f) if f is not None else []
+        io.write_json(a.out, rows + [row], indent=1)
     return row
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    main()
