@@ -652,6 +652,39 @@ def test_frying_pan_is_gripped_by_its_handle():
     assert not plan.grasp[8:].any()  # padding
 
 
+PAN_LAYER_FILES = ("KITCHEN_SCENE9_put_the_frying_pan_on_the_cabinet_shelf.bddl",
+                   "KITCHEN_SCENE9_put_the_frying_pan_under_the_cabinet_shelf.bddl")
+
+
+@pytest.mark.parametrize("name", PAN_LAYER_FILES)
+def test_frying_pan_goes_into_a_shelf_layer_disc_first(name):
+    """Into a shelf layer (front entry) the pan is gripped by its handle too, not at its centre: the wrist
+    turns on the carry so that the handle points out of the open front, the disc is set down on the
+    layer's board just past its front edge and slid in on it, its centre servoed to inside the inner
+    box while the grip stays in front of the opening; a book's front entry is unchanged."""
+    from sva_jax.sim import expert as expert_lib
+
+    t = bddl.to_task(bddl.parse(_bundled("libero90", name)))
+    (atom,) = t.goal
+    sc = scene_lib.build_scene([t])
+    pan, layer = categories.OBJECTS["chefmate_8_frypan"], categories.FIXTURES[t.entity(atom.args[1]).category]
+    phases, site, target = expert_lib.phases_for(sc, t), sc.entities[atom.args[0]].site, sc.entities[atom.args[1]].site
+    assert all(p.grasp == pan.grasp_point and p.long_grasp and p.anchor == site for p in phases[:3])
+    yaw_t = expert_lib._yaw_of(t, atom.args[1])
+    local = lambda p: expert_lib._rot(-yaw_t, *p.offset[:2])  # the offset in the layer's frame (open at -y)
+    carry, set_down, inside = phases[4], phases[7], phases[8]
+    assert expert_lib._yaw_of(t, atom.args[0]) == 0.0 and phases[0].yaw == 0.0  # gripped with the jaw at the pan's yaw
+    assert carry.yaw == pytest.approx(np.remainder(yaw_t - 0.5 * np.pi + np.pi, 2 * np.pi) - np.pi)  # the handle (+x) out of the front
+    assert local(carry)[1] < -layer.inner_half[1] - pan.grasp_point[0]  # the grip, and so the disc, in front of it
+    assert -layer.inner_half[1] - pan.footprint_radius < local(set_down)[1] < -layer.inner_half[1]  # far edge over the board
+    assert set_down.held == inside.held == site and set_down.anchor == inside.anchor == target
+    assert set_down.offset[2] == inside.offset[2] < pan.base_offset + pan.grasp_height + 0.01  # on the board
+    x, y = local(inside)
+    assert abs(x) < 1e-9 and -layer.inner_half[1] < y < 0.0 and y + pan.footprint_radius < layer.inner_half[1] + 0.005
+    assert y - pan.grasp_point[0] < -layer.inner_half[1]  # the grip stays out of the layer
+    assert phases[9].grip == expert_lib.OPEN and len(phases) <= expert_lib.MAX_PHASES
+
+
 SALAD_TRAY = "LIVING_ROOM_SCENE4_pick_up_the_salad_dressing_and_put_it_in_the_tray.bddl"
 
 
@@ -704,11 +737,9 @@ def test_expert_limit_reason_in_coverage(monkeypatch):
         assert cov[caddy.format(scene, "right")] == "ok"
     assert cov[caddy.format(2, "back")] == libero.coverage("libero10")[caddy.format(1, "back")] == "ok"
     assert cov["STUDY_SCENE1_pick_up_the_yellow_and_white_mug_and_place_it_to_the_right_of_the_caddy.bddl"] == "ok"
-    # the pan by its handle onto a support is in; into a shelf layer through the front it is not yet
+    # the pan by its handle onto a support and into the shelf's layers through the open front
     assert cov["KITCHEN_SCENE9_put_the_frying_pan_on_top_of_the_cabinet.bddl"] == "ok"
-    for layer in ("under", "on"):
-        reason = cov[f"KITCHEN_SCENE9_put_the_frying_pan_{layer}_the_cabinet_shelf.bddl"]
-        assert reason.startswith("(expert) chefmate_8_frypan_1") and "open front" in reason, reason
+    assert all(cov[f] == "ok" for f in PAN_LAYER_FILES), [cov[f] for f in PAN_LAYER_FILES]
     # the wine rack's socket is modelled (see the carry test), the bottle's carry into it not yet in MJX
     reason = cov["KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl"]
     assert reason.startswith("(expert) wine_bottle_1") and "MJX" in reason

@@ -459,6 +459,58 @@ def _into_cavity(scene, task: Task, obj: str, target: str) -> list[Phase]:
     ]
 
 
+POINT_ENTRY_RISE = 0.14  # a handled object into a layer: the grip this far above the floor on the way in
+POINT_ENTRY_OVER = 0.045  # its centre this far out of the inner box's front when set down on the floor's edge
+POINT_ENTRY_PRESS = 0.004  # the grip's height above the object's grasp height over the floor while slid in
+POINT_ENTRY_DEPTH = 0.015  # its centre this far in front of the inner box's centre (clear of the back wall)
+POINT_ENTRY_OUT = 0.22  # in front of the opening: its centre this far out of the inner box's centre
+
+
+def _into_cavity_at_point(scene, task: Task, obj: str, target: str) -> list[Phase]:
+    """Pick ``obj`` at its off-centre ``grasp_point`` (a pan's handle, as :func:`_pick_at_point`) and put
+    it In a ``front_entry`` container (a shelf's layer), disc first: lifted straight up, carried (the
+    wrist turning so that the handle points out of the opening) to where its centre lies
+    ``POINT_ENTRY_OUT`` in front of the inner box's centre, the grip ``POINT_ENTRY_RISE`` above the
+    floor, its centre held there until it hangs still; slid in until its far edge is over the floor
+    (the disc hangs tilted in the jaw, its far edge lowest, and the tilt grows while it hangs), set down
+    there (the far edge meets the floor and the disc levels), slid in on the floor servoing its centre
+    to ``POINT_ENTRY_DEPTH`` in front of the box's centre (the 18 cm disc in a 17 cm deep layer
+    overhangs the open front; In asks only for the centre inside), released, and the open hand rises
+    clear (the grip stays in front of the opening) and backs out along the handle. Slid in hanging
+    all the way, the disc's far edge met the floor at 40 degrees and dug in (MuJoCo C and MJX traces)."""
+    o, t = scene.entities[obj], scene.entities[target]
+    oc, tc = categories.OBJECTS[o.category], categories.FIXTURES[t.category]
+    g, point = oc.grasp_height, oc.grasp_point
+    yaw_o, yaw_t = _yaw_of(task, obj), _yaw_of(task, target)
+    jaw = _fold(yaw_o)
+    out_dir = yaw_t - 0.5 * math.pi  # the opening faces the fixture frame's -y
+    # the handle (along the object's grasp point) pointing out of the opening: the wrist turns by as much
+    carry = math.remainder(jaw + out_dir - (yaw_o + math.atan2(point[1], point[0])), 2 * math.pi)
+    reach = math.hypot(*point)
+    hx, hy = reach * math.cos(out_dir), reach * math.sin(out_dir)  # centre -> grip, carried
+    c = lambda depth: _rot(yaw_t, 0.0, depth)  # the object's centre on the layer's axis
+    fx, fy = c(-POINT_ENTRY_OUT)
+    ex, ey = c(-tc.inner_half[1] - POINT_ENTRY_OVER)
+    ix, iy = c(-POINT_ENTRY_DEPTH)
+    z = tc.floor + POINT_ENTRY_RISE
+    low = tc.floor + oc.base_offset + g + POINT_ENTRY_PRESS
+    pick = dict(align_yaw=True, long_grasp=True, turn=0.0, yaw=jaw, grasp=point)  # the jaw across the handle
+    return [
+        Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
+        Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
+        Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
+        Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.3, tol=0.015, yaw=jaw, grasp=point),
+        Phase(t.site, (fx + hx, fy + hy, z), CLOSE, speed=0.4, tol=0.012, max_steps=80, yaw=carry),
+        Phase(t.site, (fx, fy, z), CLOSE, speed=0.2, tol=0.006, min_steps=4, yaw=carry, held=o.site),
+        Phase(t.site, (ex, ey, z), CLOSE, speed=0.3, tol=0.008, max_steps=30, yaw=carry, held=o.site),
+        Phase(t.site, (ex, ey, low), CLOSE, speed=0.3, tol=0.006, max_steps=30, yaw=carry, held=o.site),
+        Phase(t.site, (ix, iy, low), CLOSE, speed=0.2, tol=0.006, yaw=carry, held=o.site),
+        Phase(t.site, (ix, iy, low), OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=carry, held=o.site),
+        Phase(scene.ee_site, (0.0, 0.0, 0.06), OPEN, speed=0.4, tol=0.012, yaw=carry),
+        Phase(scene.ee_site, (0.6 * hx, 0.6 * hy, 0.0), OPEN, speed=0.6, tol=0.02, yaw=carry),
+    ]
+
+
 def _knob(scene, fixture: str, turn_on: bool, start: float) -> list[Phase]:
     """Push the lever along its arc: on = increasing angle (tip moves towards -x at 0 rad)."""
     p = scene.entities[fixture].pivot_site
@@ -531,7 +583,10 @@ def phases_for(scene, task: Task) -> list[Phase]:
         if holds_at_start(task, atom):
             continue
         if pred == "In" and getattr(categories.lookup(task.entity(args[1]).category), "front_entry", False):
-            phases += _into_cavity(scene, task, args[0], args[1])
+            if categories.OBJECTS[task.entity(args[0]).category].grasp_point != (0.0, 0.0):
+                phases += _into_cavity_at_point(scene, task, args[0], args[1])
+            else:
+                phases += _into_cavity(scene, task, args[0], args[1])
         elif pred == "On" and categories.OBJECTS[task.entity(args[0]).category].grasp_point != (0.0, 0.0):
             phases += _pick_at_point(scene, task, args[0], args[1])
         elif pred in ("On", "In"):

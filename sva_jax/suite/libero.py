@@ -41,10 +41,6 @@ def expert_limit(task: Task) -> str | None:
         if why is not None:
             return f"{atom.args[1]}: {why} (BUILD_NOTES.md: desk caddy)"
         obj_category = categories.OBJECTS.get(task.entity(atom.args[0]).category)
-        if (atom.predicate == "In" and getattr(target, "front_entry", False) and obj_category is not None
-                and obj_category.grasp_point != (0.0, 0.0)):
-            return (f"{atom.args[0]}: the expert carries a handled object only onto a support; through a "
-                    f"shelf layer's open front 0 / 10 in MJX (BUILD_NOTES.md: frying pan)")
         if atom.predicate == "On" and target.name == "wine_rack":
             return (f"{atom.args[0]}: the bottle slips out of the jaw on the carry over the rack in MJX "
                     f"(0 / 10; MuJoCo C 10 / 10; BUILD_NOTES.md: wine rack)")
