@@ -247,17 +247,29 @@ def _pick_at_point(scene, task: Task, obj: str, target: str) -> list[Phase]:
     yaw = _yaw_of(task, obj)
     jaw, (px, py) = _fold(yaw), _rot(yaw, *point)
     high = max(above, g + 0.14)  # above the target's site; the object's origin starts base_offset above the table
-    pick = dict(align_yaw=True, long_grasp=True, turn=0.0, yaw=jaw, grasp=point)  # the jaw along the body's y
-    return [
-        Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
-        Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
-        Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
+    return _grip_at_point(o.site, g, jaw, point) + [
         Phase(o.site, (0.0, 0.0, max(g + 0.14, high - oc.base_offset)), CLOSE, speed=0.3, tol=0.015, yaw=jaw, grasp=point),
         Phase(t.site, (px, py, high), CLOSE, speed=0.4, tol=0.012, yaw=jaw),
         Phase(t.site, (0.0, 0.0, release), CLOSE, speed=0.25, tol=0.006, min_steps=6, yaw=jaw, held=o.site),
         Phase(t.site, (0.0, 0.0, release), OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=jaw, held=o.site),
         Phase(t.site, (px, py, release + 0.12), OPEN, speed=0.6, tol=0.02, yaw=jaw),
     ]
+
+
+def _grip_at_point(site: int, g: float, jaw: float, point: tuple[float, float]) -> list[Phase]:
+    """Down to an object's off-centre grasp ``point`` (a pan's handle) with the jaw at ``jaw`` across it
+    (along the body's y), and the close: the start of every plan that carries an object by its handle."""
+    pick = dict(align_yaw=True, long_grasp=True, turn=0.0, yaw=jaw, grasp=point)
+    return [
+        Phase(site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
+        Phase(site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
+        Phase(site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
+    ]
+
+
+def handled(task: Task, obj: str) -> bool:
+    """Whether ``obj`` is gripped at an off-centre grasp point (a pan's handle), not at its centre."""
+    return categories.OBJECTS[task.entity(obj).category].grasp_point != (0.0, 0.0)
 
 
 def _on_heights(oc: categories.ObjectCategory, tc) -> tuple[float, float]:
@@ -494,11 +506,7 @@ def _into_cavity_at_point(scene, task: Task, obj: str, target: str) -> list[Phas
     ix, iy = c(-POINT_ENTRY_DEPTH)
     z = tc.floor + POINT_ENTRY_RISE
     low = tc.floor + oc.base_offset + g + POINT_ENTRY_PRESS
-    pick = dict(align_yaw=True, long_grasp=True, turn=0.0, yaw=jaw, grasp=point)  # the jaw across the handle
-    return [
-        Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
-        Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
-        Phase(o.site, (0.0, 0.0, g), CLOSE, speed=0.3, tol=1.0, min_steps=8, **pick),
+    return _grip_at_point(o.site, g, jaw, point) + [
         Phase(o.site, (0.0, 0.0, g + 0.14), CLOSE, speed=0.3, tol=0.015, yaw=jaw, grasp=point),
         Phase(t.site, (fx + hx, fy + hy, z), CLOSE, speed=0.4, tol=0.012, max_steps=80, yaw=carry),
         Phase(t.site, (fx, fy, z), CLOSE, speed=0.2, tol=0.006, min_steps=4, yaw=carry, held=o.site),
@@ -583,11 +591,9 @@ def phases_for(scene, task: Task) -> list[Phase]:
         if holds_at_start(task, atom):
             continue
         if pred == "In" and getattr(categories.lookup(task.entity(args[1]).category), "front_entry", False):
-            if categories.OBJECTS[task.entity(args[0]).category].grasp_point != (0.0, 0.0):
-                phases += _into_cavity_at_point(scene, task, args[0], args[1])
-            else:
-                phases += _into_cavity(scene, task, args[0], args[1])
-        elif pred == "On" and categories.OBJECTS[task.entity(args[0]).category].grasp_point != (0.0, 0.0):
+            into = _into_cavity_at_point if handled(task, args[0]) else _into_cavity
+            phases += into(scene, task, args[0], args[1])
+        elif pred == "On" and handled(task, args[0]):
             phases += _pick_at_point(scene, task, args[0], args[1])
         elif pred in ("On", "In"):
             compartment = compartment_slot(task, atom)
