@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import Literal
 
 import numpy as np
 
@@ -27,7 +28,7 @@ class TraceConfig:
     task: str = ""  # full task name
     states: int = 10  # as the sweep's --states (the keys depend on it)
     worlds: tuple[int, ...] = ()  # initial states to trace (all when empty)
-    engine: str = "mjx"  # mjx | c
+    engine: Literal["mjx", "c"] = "mjx"  # MJX (what the sweep measures) or MuJoCo C
     every: int = 0  # > 0: also print every this many steps
 
 
@@ -161,8 +162,9 @@ def _line(env, tr, k, names) -> str:
 
 def main(argv: Sequence[str] | None = None) -> None:
     cfg = cli.parse(TraceConfig, argv, prog="python -m experiments.expert_trace")
-    if cfg.engine not in ("mjx", "c"):
-        cli.fail(f"--engine: mjx or c, got {cfg.engine!r}")
+    bad = [w for w in cfg.worlds if not 0 <= w < cfg.states]
+    if bad:
+        cli.fail(f"--worlds: {bad} not among the --states {cfg.states} initial states (0 to {cfg.states - 1})")
     runtime.configure()
     from sva_jax.sim import env as env_lib
 

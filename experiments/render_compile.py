@@ -10,16 +10,14 @@ Appends {variant, device, batch, chunk, image_size, compile_s, frames_per_s} to 
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import os
 import time
+from collections.abc import Sequence
 from typing import Literal
 
-from collections.abc import Sequence
-
-from sva_jax import cli
+from sva_jax import cli, io
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,10 +61,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
            "frames_per_s": fps, "checksum": int(img.astype(np.int64).sum())}
     print(json.dumps(row), flush=True)
     if a.out:
-        from sva_jax import io
-
-        with open(a.out) if os.path.exists(a.out) else contextlib.nullcontext() as f:
-            rows = json.load(f) if f is not None else []
+        rows = []
+        if os.path.exists(a.out):
+            with open(a.out) as f:
+                rows = json.load(f)
         io.write_json(a.out, rows + [row], indent=1)
     return row
 

@@ -175,9 +175,9 @@ def _episode_length(traj: dict, k: int) -> int:
 def _render_episodes(frames: FrameRenderer, traj: dict, worlds: Sequence[int]) -> list[np.ndarray]:
     """The agentview frames (T, H, W, 3) of these worlds' episodes, rendered from their recorded poses in one
     call of the env's frame renderer (the program the evaluator renders with too)."""
-    lengths = [_episode_length(traj, k) for k in worlds]
     if not worlds:
         return []
+    lengths = [_episode_length(traj, k) for k in worlds]
     poses = Poses(*(np.concatenate([x[:n, k] for n, k in zip(lengths, worlds)]) for x in traj["poses"]))
     images = frames.render(poses)
     return np.split(images, np.cumsum(lengths)[:-1])
