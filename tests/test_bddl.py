@@ -15,6 +15,7 @@ from sva_jax.suite import Atom, bddl, categories, get_suite, libero, scenes
 from sva_jax.suite.task import TaskSpecError, validate
 
 STOVE_MOKA = "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it.bddl"
+WINE_RACK = "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack"
 CABINET = "KITCHEN_SCENE10_close_the_top_drawer_of_the_cabinet_and_put_the_black_bowl_on_top_of_it.bddl"
 
 
@@ -572,7 +573,7 @@ def test_shelf_top_and_wine_rack_are_reached_by_a_carry_up_then_across():
     book = categories.OBJECTS["yellow_book"]
     assert phases[5].offset[2] - book.grasp_height - book.base_offset == pytest.approx(shelf.carry_over)
 
-    t = bddl.to_task(bddl.parse(_bundled("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl")))
+    t = bddl.to_task(bddl.parse(_bundled("libero90", WINE_RACK + ".bddl")))
     assert t.goal == (Atom("On", ("wine_bottle_1", "wine_rack_1")),)
     sc = scene_lib.build_scene([t])
     d = mujoco.MjData(sc.mj_model)
@@ -589,6 +590,29 @@ def test_shelf_top_and_wine_rack_are_reached_by_a_carry_up_then_across():
     geom = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
     pairs = {frozenset((int(a), int(b))) for a, b in zip(m.pair_geom1, m.pair_geom2)}
     assert all(frozenset((geom("wine_bottle_1_geom0"), geom(f"wine_rack_1_geom{k}"))) in pairs for k in range(5))
+
+
+def test_wine_bottle_is_gripped_on_two_faces_of_its_prism():
+    """The bottle's 12-sided prism has vertex edges on its y axis, where the jaw closes at yaw 0: gripped on two
+    of them it walked along the pads and tipped out of the jaw in MJX. Its grasp turns the jaw by pi / 12, so
+    the jaw closes along two faces' normals; the lift turns it back. No other moved object's grasp changes."""
+    from sva_jax.sim import expert as expert_lib
+
+    t = next(t for t in get_suite("libero90") if t.name == WINE_RACK)
+    sc = scene_lib.build_scene([t])
+    phases, site = expert_lib.phases_for(sc, t), sc.entities["wine_bottle_1"].site
+    (rb, rt, hh, sides), = (p.size for p in categories.OBJECTS["wine_bottle"].parts)
+    assert all(p.anchor == site and not p.align_yaw and p.yaw == pytest.approx(np.pi / sides) for p in phases[:3])
+    assert phases[3].yaw == 0.0 and phases[2].grip == expert_lib.CLOSE and expert_lib._yaw_of(t, "wine_bottle_1") == 0.0
+    bottom = scene_lib._prism_vertices(rb, rt, hh, int(sides))[:int(sides), :2]  # the body frame is the world's
+    normals = bottom + np.roll(bottom, -1, axis=0)  # each bottom edge's midpoint lies along its face's normal
+    square_on = lambda yaw, points: np.max(np.abs(points @ [-np.sin(yaw), np.cos(yaw)]) / np.linalg.norm(points, axis=1))
+    assert square_on(0.0, bottom) == pytest.approx(1.0)  # at yaw 0 the jaw (closing along the gripper's y) meets vertices
+    assert square_on(phases[2].yaw, normals) == pytest.approx(1.0)  # at the grasp's yaw, two faces
+    turned = {(s, task.name, a.args[0]) for s in ("libero10", "libero90") for task in get_suite(s) for a in task.goal
+              if a.predicate in ("On", "In") and expert_lib.grasp_yaw(task, a.args[0]) is not None}
+    assert turned == {("libero90", WINE_RACK, "wine_bottle_1"),
+                      ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_in_the_bottom_drawer_of_the_cabinet", "wine_bottle_1")}
 
 
 def test_stack_cycle_is_refused(tmp_path):
@@ -740,9 +764,8 @@ def test_expert_limit_reason_in_coverage(monkeypatch):
     # the pan by its handle onto a support and into the shelf's layers through the open front
     assert cov["KITCHEN_SCENE9_put_the_frying_pan_on_top_of_the_cabinet.bddl"] == "ok"
     assert all(cov[f] == "ok" for f in PAN_LAYER_FILES), [cov[f] for f in PAN_LAYER_FILES]
-    # the wine rack's socket is modelled (see the carry test), the bottle's carry into it not yet in MJX
-    reason = cov["KITCHEN_SCENE4_put_the_wine_bottle_on_the_wine_rack.bddl"]
-    assert reason.startswith("(expert) wine_bottle_1") and "MJX" in reason
+    # the wine bottle into the rack's socket, gripped on two faces of its prism (see the carry and grasp tests)
+    assert cov[WINE_RACK + ".bddl"] == "ok"
 
 
 # --------------------------------------------------------------------- suites
@@ -818,12 +841,15 @@ def test_expert_puts_two_objects_in_one_basket_in_mjx():
     # the predicate is tested above, the expert's 12 / 12 is experiments/libero_expert.py's, README: one MJX
     # compile per scene is more than the CPU suite can spend on every case.)
     ("libero90", STACK_IN_TRAY[:-5], ("akita_black_bowl_2", "akita_black_bowl_1")),
+    # the wine bottle over the rack's walls into its socket, gripped on two faces (on two vertex edges it
+    # slipped out of the jaw on the carry in every MJX world)
+    ("libero90", WINE_RACK, ("wine_bottle_1",)),
 ])
 def test_expert_solves_new_libero_goals_in_mjx(suite, name, moved):
-    """A stack end to end in MJX, one world: a LIBERO task through the scene builder, the expert's plan and
-    the goal predicates (one MJX compile: 244 s on a 2-core CPU shared with two other MJX jobs; the scene's
-    run of libero_expert.py took 61-114 s). A conjunction of goals is the two-objects test's; the knob
-    turn the tiny suite's (test_sim)."""
+    """A stack, and the wine bottle into its rack, end to end in MJX, one world: a LIBERO task through the
+    scene builder, the expert's plan and the goal predicates (one MJX compile each: the stack's 244 s on a
+    2-core CPU shared with two other MJX jobs; the scene's run of libero_expert.py took 61-114 s). A
+    conjunction of goals is the two-objects test's; the knob turn the tiny suite's (test_sim)."""
     from sva_jax.sim import env as env_lib
     from sva_jax.sim import expert as expert_lib
     from sva_jax.sim import predicates, rollout

@@ -114,6 +114,16 @@ def long_grasp(category: categories.ObjectCategory) -> bool:
     return any(p.kind == "box" and p.collide for p in category.parts) and 2 * max(hx, hy) > MAX_GRASP_SPAN
 
 
+def grasp_yaw(task: Task, obj: str) -> float | None:
+    """The jaw's world yaw at a centred grasp of ``obj`` whose category sets ``grasp_yaw`` (the wine bottle,
+    gripped on two faces of its prism, at the middle of its start yaws), else None (the usual grasp: a box
+    in its frame, a round object at yaw 0). Lift and carry turn the jaw back to their own yaw, the held
+    object with it."""
+    e = task.entity(obj)
+    turn = categories.OBJECTS[e.category].grasp_yaw
+    return _fold(_yaw_of(task, obj) + turn) if turn else None
+
+
 def near_base(task: Task, obj: str) -> bool:
     """Whether ``obj`` is round (a prism gripped at its centre: the same grasp at any wrist yaw) and starts
     within ``NEAR_BASE`` of the robot's base, where it is picked from the side (:func:`_side_pick`)."""
@@ -149,7 +159,9 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
     (dx, dy, yaw) at that world offset with the gripper at that yaw (a row, see :func:`row_slots`):
     the jaw across the row, so that opening it never reaches a neighbour, and a box gripped
     across its long side, so that its short side lies along the row. ``side``: a round object near
-    the robot's base, picked from the side (:func:`_side_pick`; without a slot only)."""
+    the robot's base, picked from the side (:func:`_side_pick`; without a slot only). ``pick_yaw``: the
+    jaw's yaw at the grasp, into a compartment (:func:`compartment_pick_yaw`) or, without a slot, for a
+    category with a ``grasp_yaw`` (:func:`grasp_yaw`)."""
     o, t = scene.entities[obj], scene.entities[target]
     oc, tc = categories.lookup(o.category), categories.lookup(t.category)
     g = oc.grasp_height
@@ -166,6 +178,8 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
         pick = dict(align_yaw=boxy)
         if long_grasp(oc):  # the jaw (the gripper's y) across the box's thickness: turn 0 if its long side is x
             pick = dict(align_yaw=True, long_grasp=True, turn=0.0 if hx >= hy else 0.5 * math.pi)
+        if pick_yaw is not None:  # a prism gripped on two faces (grasp_yaw)
+            pick = dict(yaw=pick_yaw)
         lift = _side_pick(o, g) if side else [
             Phase(o.site, (0.0, 0.0, g + 0.09), OPEN, speed=1.0, tol=0.012, **pick),
             Phase(o.site, (0.0, 0.0, g), OPEN, speed=0.5, tol=0.006, **pick),
@@ -599,7 +613,8 @@ def phases_for(scene, task: Task) -> list[Phase]:
             compartment = compartment_slot(task, atom)
             slot = slots.get(args[0]) or compartment
             phases += _pick_and_place(scene, args[0], args[1], into=pred == "In", slot=slot, settle=compartment is not None,
-                                      pick_yaw=compartment_pick_yaw(task, atom) if compartment is not None else None,
+                                      pick_yaw=compartment_pick_yaw(task, atom) if compartment is not None
+                                      else grasp_yaw(task, args[0]),
                                       side=slot is None and near_base(task, args[0]))
         elif pred in ("Open", "Close"):
             joint, start = _joint_start(task, args[0])

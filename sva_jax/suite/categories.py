@@ -44,6 +44,10 @@ class ObjectCategory:
     # Where the top-down grasp holds it, (x, y) in the body frame: the centre, or a handle along the
     # body's x axis, which the jaw closes across (along the body's y); sim/expert.py turns it by the yaw.
     grasp_point: tuple[float, float] = (0.0, 0.0)
+    # A centred grasp: the jaw's yaw in the body frame (0: it closes along the body's y). A prism of 12 sides
+    # has vertices on its y axis, so at 0 the flat pads meet two vertex edges; pi / 12 puts them on two
+    # opposite faces (sim/expert.py: grasp_yaw).
+    grasp_yaw: float = 0.0
     # More bounding circles (x, y, radius) in the body frame beside the ``footprint_radius`` one about
     # the origin (a pan's handle), for region overlap checks (suite/task.py: footprint_gap).
     footprint_extra: tuple[tuple[float, float, float], ...] = ()
@@ -241,9 +245,11 @@ OBJECTS.update({
             "black_book", (Part("box", (0.05, 0.015, 0.07), rgba=DARK),), mass=0.15,
             base_offset=0.07, top_height=0.07, footprint_radius=0.053, grasp_height=0.045,
         ),
-        ObjectCategory(  # wine bottle, 22 cm tall, narrowing to the neck (no supported task moves it yet)
+        ObjectCategory(  # wine bottle, 22 cm tall, narrowing to the neck, gripped on two of its faces: held
+            # on two vertex edges, it walked along the pads and tilted in the jaw, and in MJX it slipped out
+            # on the carry over the wine rack (BUILD_NOTES.md: wine rack)
             "wine_bottle", (Part("prism", (0.034, 0.015, 0.11, 12), rgba=(0.2, 0.3, 0.15, 1.0)),), mass=0.4,
-            base_offset=0.11, top_height=0.11, footprint_radius=0.036, grasp_height=0.03,
+            base_offset=0.11, top_height=0.11, footprint_radius=0.036, grasp_height=0.03, grasp_yaw=math.pi / 12,
         ),
         ObjectCategory(  # shallow tray, 3 cm walls
             "wooden_tray", _basket_parts(0.09, 0.006, 0.03, WOOD), mass=0.5,

@@ -36,14 +36,10 @@ def files(suite: str) -> list[str]:
 def expert_limit(task: Task) -> str | None:
     """Why the scripted expert (``sim/expert.py``) cannot solve ``task``, or None."""
     for atom in task.goal:
-        target = categories.lookup(task.entity(atom.args[-1]).category)
         why = expert_lib.compartment_limit(task, atom)
         if why is not None:
             return f"{atom.args[1]}: {why} (BUILD_NOTES.md: desk caddy)"
         obj_category = categories.OBJECTS.get(task.entity(atom.args[0]).category)
-        if atom.predicate == "On" and target.name == "wine_rack":
-            return (f"{atom.args[0]}: the bottle slips out of the jaw on the carry over the rack in MJX "
-                    f"(0 / 10; MuJoCo C 10 / 10; BUILD_NOTES.md: wine rack)")
         if atom.predicate in ("On", "In"):
             width = expert_lib.grasp_span(obj_category)
             if width > expert_lib.MAX_GRASP_SPAN:
