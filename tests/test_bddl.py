@@ -592,27 +592,62 @@ def test_shelf_top_and_wine_rack_are_reached_by_a_carry_up_then_across():
     assert all(frozenset((geom("wine_bottle_1_geom0"), geom(f"wine_rack_1_geom{k}"))) in pairs for k in range(5))
 
 
-def test_wine_bottle_is_gripped_on_two_faces_of_its_prism():
-    """The bottle's 12-sided prism has vertex edges on its y axis, where the jaw closes at yaw 0: gripped on two
-    of them it walked along the pads and tipped out of the jaw in MJX. Its grasp turns the jaw by pi / 12, so
-    the jaw closes along two faces' normals; the lift turns it back. No other moved object's grasp changes."""
+BOTH_MOKA_POTS = "KITCHEN_SCENE8_put_both_moka_pots_on_the_stove"
+
+
+def test_prisms_are_gripped_on_two_faces():
+    """The wine bottle's 12-sided and the moka pot's 8-sided prism have vertex edges on their y axes, where the jaw
+    closes at yaw 0: gripped on two of them, they walked along the pads and tipped out of the jaw in MJX. Their
+    grasp turns the jaw by pi / sides, so the jaw closes along two faces' normals; the lift turns it back. In a
+    row (both moka pots on the stove) the grasp is the face grasp nearest the slot's yaw, a face's half pitch
+    from it, and the lift turns to the slot's yaw; the tapered pot, hanging tilted, is lowered by its bottom
+    centre (``held_below``), on which it rights itself once released. No other moved object's grasp changes,
+    and no other plan servoes a point below a held site."""
     from sva_jax.sim import expert as expert_lib
 
-    t = next(t for t in get_suite("libero90") if t.name == WINE_RACK)
-    sc = scene_lib.build_scene([t])
-    phases, site = expert_lib.phases_for(sc, t), sc.entities["wine_bottle_1"].site
-    (rb, rt, hh, sides), = (p.size for p in categories.OBJECTS["wine_bottle"].parts)
-    assert all(p.anchor == site and not p.align_yaw and p.yaw == pytest.approx(np.pi / sides) for p in phases[:3])
-    assert phases[3].yaw == 0.0 and phases[2].grip == expert_lib.CLOSE and expert_lib._yaw_of(t, "wine_bottle_1") == 0.0
-    bottom = scene_lib._prism_vertices(rb, rt, hh, int(sides))[:int(sides), :2]  # the body frame is the world's
-    normals = bottom + np.roll(bottom, -1, axis=0)  # each bottom edge's midpoint lies along its face's normal
-    square_on = lambda yaw, points: np.max(np.abs(points @ [-np.sin(yaw), np.cos(yaw)]) / np.linalg.norm(points, axis=1))
-    assert square_on(0.0, bottom) == pytest.approx(1.0)  # at yaw 0 the jaw (closing along the gripper's y) meets vertices
-    assert square_on(phases[2].yaw, normals) == pytest.approx(1.0)  # at the grasp's yaw, two faces
+    def on_faces(category: str, yaw: float) -> bool:  # the jaw (closing along the gripper's y) square on two faces
+        (rb, rt, hh, sides), = (p.size for p in categories.OBJECTS[category].parts)
+        bottom = scene_lib._prism_vertices(rb, rt, hh, int(sides))[:int(sides), :2]  # the body frames are the world's
+        normals = bottom + np.roll(bottom, -1, axis=0)  # each bottom edge's midpoint lies along its face's normal
+        square_on = lambda points: np.max(np.abs(points @ [-np.sin(yaw), np.cos(yaw)]) / np.linalg.norm(points, axis=1))
+        return square_on(normals) == pytest.approx(1.0) and square_on(bottom) < 0.999
+
+    libero90, libero10 = ({t.name: t for t in get_suite(s)} for s in ("libero90", "libero10"))
+    for task, obj, category in ((libero90[WINE_RACK], "wine_bottle_1", "wine_bottle"),
+                                (libero90["KITCHEN_SCENE3_put_the_moka_pot_on_the_stove"], "moka_pot_1", "moka_pot")):
+        sc = scene_lib.build_scene([task])
+        phases, site = expert_lib.phases_for(sc, task), sc.entities[obj].site
+        assert expert_lib._yaw_of(task, obj) == 0.0 and not on_faces(category, 0.0)  # at yaw 0: two vertex edges
+        assert all(p.anchor == site and not p.align_yaw and on_faces(category, p.yaw) for p in phases[:3])
+        assert phases[3].yaw == 0.0 and phases[2].grip == expert_lib.CLOSE
+
+    task = libero10[BOTH_MOKA_POTS]
+    sc, slots = scene_lib.build_scene([task]), expert_lib.row_slots(task)
+    phases = expert_lib.phases_for(sc, task)
+    for obj in ("moka_pot_1", "moka_pot_2"):
+        k = next(i for i, p in enumerate(phases) if p.anchor == sc.entities[obj].site)
+        slot_yaw = slots[obj][2]
+        assert not on_faces("moka_pot", slot_yaw)  # the row's own yaw meets two vertex edges
+        assert all(on_faces("moka_pot", p.yaw) and abs(p.yaw - slot_yaw) == pytest.approx(np.pi / 8) for p in phases[k:k + 3])
+        assert phases[k + 2].grip == expert_lib.CLOSE and phases[k + 3].yaw == pytest.approx(slot_yaw)
+        release = phases[k + 5]
+        assert release.held == sc.entities[obj].site and release.offset[:2] == pytest.approx(slots[obj][:2])
+        assert release.held_below == categories.OBJECTS["moka_pot"].base_offset and phases[k + 6].grip == expert_lib.OPEN
+    assert expert_lib.tapered(categories.OBJECTS["moka_pot"]) and not expert_lib.tapered(categories.OBJECTS["cube"])
+    below = set()
+    for suite in ("tiny", "libero10", "libero90"):
+        for scene_tasks in scenes(get_suite(suite)).values():
+            sc = scene_lib.build_scene(list(scene_tasks))
+            below |= {t.name for t in scene_tasks if any(p.held_below for p in expert_lib.phases_for(sc, t))}
+    assert below == {BOTH_MOKA_POTS}
     turned = {(s, task.name, a.args[0]) for s in ("libero10", "libero90") for task in get_suite(s) for a in task.goal
               if a.predicate in ("On", "In") and expert_lib.grasp_yaw(task, a.args[0]) is not None}
     assert turned == {("libero90", WINE_RACK, "wine_bottle_1"),
-                      ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_in_the_bottom_drawer_of_the_cabinet", "wine_bottle_1")}
+                      ("libero90", "KITCHEN_SCENE4_put_the_wine_bottle_in_the_bottom_drawer_of_the_cabinet", "wine_bottle_1"),
+                      ("libero90", "KITCHEN_SCENE3_put_the_moka_pot_on_the_stove", "moka_pot_1"),
+                      ("libero90", "KITCHEN_SCENE8_put_the_right_moka_pot_on_the_stove", "moka_pot_1"),
+                      ("libero10", STOVE_MOKA.removesuffix(".bddl"), "moka_pot_1"),
+                      ("libero10", BOTH_MOKA_POTS, "moka_pot_1"), ("libero10", BOTH_MOKA_POTS, "moka_pot_2")}
 
 
 def test_stack_cycle_is_refused(tmp_path):

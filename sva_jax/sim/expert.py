@@ -46,6 +46,9 @@ class Phase:
     long_grasp: bool = False  # align_yaw with the jaw across the box's long side (its x side if turn = pi/2)
     turn: float = 0.0  # long_grasp: pi/2 if the box's long side is its x side, 0 if its y side
     held: int = -1  # site of the held object: the waypoint's x, y are for it instead of the TCP
+    # With ``held``: the point servoed lies this far below the held site along the object's own z axis (a tilted
+    # object's bottom centre, which stays where it is set down while the object rights itself), 0: the site
+    held_below: float = 0.0
     grasp: tuple[float, float] = (0.0, 0.0)  # a point (x, y) in the anchor's frame, turned by its yaw when latched (a handle)
 
 
@@ -64,6 +67,7 @@ class Plan:
     long_grasp: Array  # (P,) bool
     turn: Array  # (P,)
     held: Array  # (P,) int32, -1 = none
+    held_below: Array  # (P,)
     grasp: Array  # (P, 2)
     num_phases: Array  # () int32
 
@@ -114,14 +118,31 @@ def long_grasp(category: categories.ObjectCategory) -> bool:
     return any(p.kind == "box" and p.collide for p in category.parts) and 2 * max(hx, hy) > MAX_GRASP_SPAN
 
 
-def grasp_yaw(task: Task, obj: str) -> float | None:
+def grasp_yaw(task: Task, obj: str, near: float | None = None) -> float | None:
     """The jaw's world yaw at a centred grasp of ``obj`` whose category sets ``grasp_yaw`` (the wine bottle,
-    gripped on two faces of its prism, at the middle of its start yaws), else None (the usual grasp: a box
-    in its frame, a round object at yaw 0). Lift and carry turn the jaw back to their own yaw, the held
-    object with it."""
+    the moka pot: gripped on two faces of their prisms, at the middle of their start yaws), else None (the
+    usual grasp: a box in its frame, a round object at yaw 0). Lift and carry turn the jaw back to their own
+    yaw, the held object with it. ``near``: a row's slot yaw (:func:`row_slots`, the jaw across the row), for
+    which the face grasp nearest it is taken (the faces repeat every 2 pi / sides, so it is at most half a
+    face's pitch away; of two as near, the one nearer yaw 0, the wrist's home), unfolded so that the lift's
+    turn to the slot yaw is that short way."""
     e = task.entity(obj)
-    turn = categories.OBJECTS[e.category].grasp_yaw
-    return _fold(_yaw_of(task, obj) + turn) if turn else None
+    c = categories.OBJECTS[e.category]
+    if not c.grasp_yaw:
+        return None
+    base = _yaw_of(task, obj) + c.grasp_yaw
+    if near is None:
+        return _fold(base)
+    pitch = 2 * math.pi / next(int(p.size[3]) for p in c.parts if p.kind == "prism" and p.collide)
+    k = round((near - base) / pitch)
+    return min((base + (k + j) * pitch for j in (-1, 0, 1)), key=lambda y: (round(abs(y - near), 9), abs(y)))
+
+
+def tapered(category: categories.ObjectCategory) -> bool:
+    """Whether ``category`` is a prism narrowing upwards (the moka pot, the bottles): the flat pads touch it only
+    at their bottom edge, a pivot below its centre of mass that it tilts about in the jaw (BUILD_NOTES.md: both
+    moka pots on the stove)."""
+    return any(p.kind == "prism" and p.collide and p.size[1] < p.size[0] for p in category.parts)
 
 
 def near_base(task: Task, obj: str) -> bool:
@@ -160,8 +181,9 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
     the jaw across the row, so that opening it never reaches a neighbour, and a box gripped
     across its long side, so that its short side lies along the row. ``side``: a round object near
     the robot's base, picked from the side (:func:`_side_pick`; without a slot only). ``pick_yaw``: the
-    jaw's yaw at the grasp, into a compartment (:func:`compartment_pick_yaw`) or, without a slot, for a
-    category with a ``grasp_yaw`` (:func:`grasp_yaw`)."""
+    jaw's yaw at the grasp, into a compartment (:func:`compartment_pick_yaw`) or for a category with a
+    ``grasp_yaw`` (:func:`grasp_yaw`; in a row, the face grasp nearest the slot's yaw, which the lift turns
+    back to)."""
     o, t = scene.entities[obj], scene.entities[target]
     oc, tc = categories.lookup(o.category), categories.lookup(t.category)
     g = oc.grasp_height
@@ -198,6 +220,8 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
     hx, hy = categories.half_extents(oc)
     grip = dict(align_yaw=boxy, long_grasp=boxy, turn=0.5 * math.pi if hx >= hy else 0.0, yaw=yaw)
     carry_speed = 0.8
+    if pick_yaw is not None and not settle:  # a prism gripped on two faces, the face grasp nearest the row's yaw
+        grip["yaw"] = pick_yaw
     if settle and long_grasp(oc):  # into a compartment: the jaw across the book's thickness (compartment_slot)
         grip["turn"] = 0.0 if hx >= hy else 0.5 * math.pi
         if pick_yaw is not None:  # the grasp nearest the book's own start yaw, not the slot's (a quarter turn away: a tie)
@@ -221,8 +245,10 @@ def _pick_and_place(scene, obj: str, target: str, into: bool, slot: tuple[float,
         Phase(t.site, (dx, dy, high), CLOSE, speed=carry_speed, tol=0.012, yaw=yaw),
         *over,
         # The held object's centre, not the TCP, is brought over the slot (it may sit off-centre in the jaw).
+        # A tapered object's bottom centre instead (:func:`tapered`): it hangs tilted and rights itself on it once
+        # released, its centre moving over it (the first moka pot of a row settled 1.1-1.5 cm out, off the stove).
         Phase(t.site, (dx, dy, release), CLOSE, speed=ENTRY_SPEED if settle else 0.3, tol=0.004, min_steps=6, yaw=yaw,
-              held=o.site),
+              held=o.site, held_below=oc.base_offset if tapered(oc) and not settle else 0.0),
         Phase(t.site, (dx, dy, release), OPEN, speed=0.2, tol=1.0, min_steps=6, yaw=yaw),
         Phase(t.site, (dx, dy, release + 0.12), OPEN, speed=0.6, tol=0.02, yaw=yaw),
     ]
@@ -614,7 +640,7 @@ def phases_for(scene, task: Task) -> list[Phase]:
             slot = slots.get(args[0]) or compartment
             phases += _pick_and_place(scene, args[0], args[1], into=pred == "In", slot=slot, settle=compartment is not None,
                                       pick_yaw=compartment_pick_yaw(task, atom) if compartment is not None
-                                      else grasp_yaw(task, args[0]),
+                                      else grasp_yaw(task, args[0], near=slot[2] if slot else None),
                                       side=slot is None and near_base(task, args[0]))
         elif pred in ("Open", "Close"):
             joint, start = _joint_start(task, args[0])
@@ -642,6 +668,7 @@ def make_plan(scene, task: Task) -> Plan:
         max_steps=arr(lambda p: p.max_steps, np.int32), align_yaw=arr(lambda p: p.align_yaw, bool),
         yaw=arr(lambda p: p.yaw, np.float32), long_grasp=arr(lambda p: p.long_grasp, bool),
         turn=arr(lambda p: p.turn, np.float32), held=arr(lambda p: p.held, np.int32),
+        held_below=arr(lambda p: p.held_below, np.float32),
         grasp=arr(lambda p: p.grasp, np.float32), num_phases=np.int32(n),
     )
 
@@ -682,7 +709,8 @@ def act(env, plan: Plan, es: ExpertState, data) -> tuple[Array, ExpertState]:
     latched_yaw = jnp.where(es.entered, es.latched_yaw, yaw_now)
     target = latched + plan.offset[k]
     pos, rot = control_lib.ee_pose(env.arm, data)
-    held = data.site_xpos[jnp.maximum(plan.held[k], 0)]
+    h = jnp.maximum(plan.held[k], 0)
+    held = data.site_xpos[h] - plan.held_below[k] * data.site_xmat[h].reshape(3, 3)[:, 2]
     err = target - jnp.where(plan.held[k] >= 0, jnp.stack([held[0], held[1], pos[2]]), pos)
     cfg = env.config.control
     a_pos = err / cfg.pos_scale

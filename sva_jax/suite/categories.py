@@ -44,9 +44,9 @@ class ObjectCategory:
     # Where the top-down grasp holds it, (x, y) in the body frame: the centre, or a handle along the
     # body's x axis, which the jaw closes across (along the body's y); sim/expert.py turns it by the yaw.
     grasp_point: tuple[float, float] = (0.0, 0.0)
-    # A centred grasp: the jaw's yaw in the body frame (0: it closes along the body's y). A prism of 12 sides
-    # has vertices on its y axis, so at 0 the flat pads meet two vertex edges; pi / 12 puts them on two
-    # opposite faces (sim/expert.py: grasp_yaw).
+    # A centred grasp: the jaw's yaw in the body frame (0: it closes along the body's y). A prism of an even
+    # number of sides n has vertices on its y axis, so at 0 the flat pads meet two vertex edges; pi / n puts
+    # them on two opposite faces (sim/expert.py: grasp_yaw).
     grasp_yaw: float = 0.0
     # More bounding circles (x, y, radius) in the body frame beside the ``footprint_radius`` one about
     # the origin (a pan's handle), for region overlap checks (suite/task.py: footprint_gap).
@@ -223,9 +223,11 @@ OBJECTS.update({
             "new_salad_dressing", (Part("prism", (0.022, 0.018, 0.04, 12), rgba=(0.85, 0.85, 0.6, 1.0)),),
             mass=0.1, base_offset=0.04, top_height=0.04, footprint_radius=0.025, grasp_height=0.012,
         ),
-        ObjectCategory(  # stove-top coffee maker, 9 cm tall, octagonal
+        ObjectCategory(  # stove-top coffee maker, 9 cm tall, octagonal, gripped on two of its faces: on two
+            # vertex edges an off-centre grasp pushed it along the pads and it tipped out on the carry in MJX
+            # (BUILD_NOTES.md: the moka pot)
             "moka_pot", (Part("prism", (0.032, 0.026, 0.045, 8), rgba=STEEL),), mass=0.3,
-            base_offset=0.045, top_height=0.045, footprint_radius=0.036, grasp_height=0.015,
+            base_offset=0.045, top_height=0.045, footprint_radius=0.036, grasp_height=0.015, grasp_yaw=math.pi / 8,
         ),
         ObjectCategory(  # 8-inch pan, 18 cm across, its handle a 3 x 3 cm bar along +x (towards the
             # agentview camera at LIBERO's yaw 0) up to the rim's top, gripped across 2 cm from the rim,
