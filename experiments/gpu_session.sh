@@ -57,6 +57,7 @@ if [[ ! -f "$DATA/generate_report.json" ]]; then
     >"$ROOT/logs/generate.log" 2>&1 || { echo "$(stamp) data: FAILED (see $ROOT/logs/generate.log)"; exit 1; }
   echo "$(stamp) data: done"
 fi
+cp "$DATA/generate_report.json" "$ROOT/results/generate_report.json"  # comes back with the results
 
 train_one() {
   local model=$1 run="$ROOT/$1" resume=()

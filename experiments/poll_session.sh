@@ -14,6 +14,7 @@ for f in "$ROOT"/logs/*.log; do
 done
 if [[ -n "${OUT:-}" ]]; then  # one archive: the device tool brings back at most 8 files
   tar czf "$OUT/session.tgz" -C "$ROOT" --exclude='*/checkpoints' --exclude='*.mcap' \
-    logs results $(cd "$ROOT" && ls -d */*/done.json */eval */config.json 2>/dev/null) 2>/dev/null
+    logs results $(cd "$ROOT" && ls -d */*/done.json */eval */config.json 2>/dev/null) \
+    $([[ -f $LOG ]] && echo -C "$(dirname "$LOG")" "$(basename "$LOG")") 2>/dev/null  # the session's own lines
 fi
 true

@@ -328,3 +328,13 @@ def test_gpu_session_script_trains_evaluates_and_resumes_on_the_tiny_preset(data
     names = tarfile.open(out / "session.tgz").getnames()
     assert "results/sva-held_out.json" in names and any(n.endswith(".mp4") for n in names), names
     assert not any("checkpoints" in n for n in names)
+    # The archive, unpacked, is what experiments.session_report turns into the committed JSON.
+    unpacked = tmp_path / "unpacked"
+    tarfile.open(out / "session.tgz").extractall(unpacked, filter="data")
+    from experiments import session_report
+
+    session_report.main([str(unpacked), "--machine", "cpu", "--command", "test", "--out", str(tmp_path / "r.json")])
+    doc = json.load(open(tmp_path / "r.json"))
+    assert set(doc["models"]["sva"]["stages"]) == {"vae", "pretrain", "finetune"}
+    assert doc["models"]["sva"]["summary"]["held_out"]["episodes"] == len(TASKS)
+    assert set(doc["generate"]["tasks"]) == {t.name for t in TASKS}  # the data's report came back with the results

@@ -1,0 +1,108 @@
+"""One GPU session's numbers in one JSON, from what ``experiments/poll_session.sh`` brought back.
+
+    python -m experiments.session_report SESSION_DIR --machine "NVIDIA H100 80GB HBM3, JAX 0.11.2" \
+        --command "DEMOS=30 bash experiments/gpu_session.sh" --out experiments/results/NAME.json
+
+SESSION_DIR is the unpacked ``session.tgz``: ``results/`` (every evaluation's metrics.json as
+``MODEL-TRACES.json`` and the data's ``generate_report.json``), ``MODEL/STAGE/done.json`` (each stage's
+final metrics, compile time and throughput), ``MODEL/config.json`` and ``gpu_session.log`` (the session's
+timestamped lines). Nothing is computed here that the tools did not measure: the document copies their
+numbers and adds a per-model summary of the headline ones (success with its interval, trace error, action
+MSE) so that README rows can be checked against it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import glob
+import json
+import os
+from collections.abc import Sequence
+
+import tyro
+
+from sva_jax import cli
+from sva_jax import io as atomic_io
+
+SESSION_LOG = "gpu_session.log"
+
+
+class SessionError(ValueError):
+    pass
+
+
+@dataclasses.dataclass(frozen=True)
+class ReportConfig:
+    """``python -m experiments.session_report SESSION_DIR --machine M --command C --out FILE``."""
+
+    session: tyro.conf.Positional[str]  # the unpacked session.tgz
+    machine: str  # the accelerator and JAX version it ran on, as the reader should see them
+    command: str  # the session's command line
+    out: str  # the JSON to write
+    what: str = "the gpu recipe on the tiny suite, one GPU session"
+
+
+def _load(path: str) -> dict:
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        raise SessionError(f"{path}: {e}") from None
+
+
+def summary(metrics: dict) -> dict:
+    """The headline numbers of one evaluation's metrics.json."""
+    m = metrics["metrics"]
+    overall = m["success"]["overall"]
+    ol = m.get("open_loop") or {}
+    return {"episodes": m["episodes"], "success": overall["rate"],
+            "success_ci95": [overall["ci_low"], overall["ci_high"]], "trace_error_px": m.get("trace_error"),
+            "per_task_success": {t: v["success"]["rate"] for t, v in m.get("per_task", {}).items()},
+            **{k: ol[k] for k in ("action_mse", "psnr_db", "ssim") if k in ol}}
+
+
+def report(session: str) -> dict:
+    """Everything under ``session`` the report holds (see the module docstring)."""
+    if not os.path.isdir(os.path.join(session, "results")):
+        raise SessionError(f"{session}: no results/ folder (is it an unpacked session.tgz?)")
+    doc: dict = {"models": {}}
+    gen = os.path.join(session, "results", "generate_report.json")
+    if os.path.isfile(gen):
+        doc["generate"] = _load(gen)
+    log = os.path.join(session, SESSION_LOG)
+    if os.path.isfile(log):
+        with open(log) as f:
+            doc["session_log"] = [line.rstrip("\n") for line in f if line[:2].isdigit() and line[2:3] == ":"]
+    for config in sorted(glob.glob(os.path.join(session, "*", "config.json"))):
+        model_dir = os.path.dirname(config)
+        model = os.path.basename(model_dir)
+        if model in ("logs", "results"):
+            continue
+        entry: dict = {"stages": {}, "eval": {}, "summary": {}}
+        for done in sorted(glob.glob(os.path.join(model_dir, "*", "done.json"))):
+            entry["stages"][os.path.basename(os.path.dirname(done))] = _load(done)
+        for path in sorted(glob.glob(os.path.join(session, "results", f"{model}-*.json"))):
+            traces = os.path.basename(path)[len(model) + 1 : -len(".json")]
+            metrics = _load(path)
+            entry["eval"][traces] = metrics
+            entry["summary"][traces] = summary(metrics)
+        doc["models"][model] = entry
+    if not doc["models"]:
+        raise SessionError(f"{session}: no MODEL/config.json (no model trained in this session)")
+    return doc
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    cfg = cli.parse(ReportConfig, argv, prog="python -m experiments.session_report")
+    with cli.exits_on(SessionError):
+        doc = {"what": cfg.what, "machine": cfg.machine, "command": cfg.command, **report(cfg.session)}
+    atomic_io.write_json(cfg.out, doc)
+    for model, entry in doc["models"].items():
+        for traces, s in entry["summary"].items():
+            print(f"{model} --traces {traces}: success {s['success']} {s['success_ci95']}, "
+                  f"trace error {s['trace_error_px']}, action mse {s.get('action_mse')}")
+    print(f"wrote {cfg.out}")
+
+
+if __name__ == "__main__":
+    main()
