@@ -5,7 +5,8 @@ with and without shadows, and the frames/s it renders a batch of worlds at.
     python -m experiments.render_compile --variant no_shadows --out ...
 
 One variant per process (JAX's persistent cache is turned off here), so every compile starts cold.
-Appends {variant, device, batch, chunk, image_size, compile_s, frames_per_s} to the JSON list at --out.
+Appends {variant, device, batch, chunk, image_size, compile_s, frames_per_s, checksum, xla_flags} to the JSON
+list at --out (``experiments/render_compile_flags.sh`` runs it under several XLA flags at once).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ class Args:
 def main(argv: Sequence[str] | None = None) -> dict:
     a = cli.parse(Args, argv, prog="python -m experiments.render_compile")
     os.environ["SVA_JAX_CACHE"] = "0"
+    xla_flags = os.environ.get("XLA_FLAGS", "")  # as given (runtime.configure may add the CPU default)
     from sva_jax import runtime
 
     runtime.configure()
@@ -58,7 +60,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     fps = 5 * a.batch / (time.perf_counter() - t)
     row = {"variant": a.variant, "device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
            "batch": a.batch, "chunk": frames.chunk, "image_size": a.image_size, "compile_s": compile_s,
-           "frames_per_s": fps, "checksum": int(img.astype(np.int64).sum())}
+           "frames_per_s": fps, "checksum": int(img.astype(np.int64).sum()), "xla_flags": xla_flags}
     print(json.dumps(row), flush=True)
     if a.out:
         rows = []
