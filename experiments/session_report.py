@@ -40,6 +40,7 @@ class ReportConfig:
     command: str  # the session's command line
     out: str  # the JSON to write
     what: str = "the gpu recipe on the tiny suite, one GPU session"
+    note: str = ""  # what the tools' files do not say (a session cut short, and where)
 
 
 def _load(path: str) -> dict:
@@ -95,7 +96,8 @@ def report(session: str) -> dict:
 def main(argv: Sequence[str] | None = None) -> None:
     cfg = cli.parse(ReportConfig, argv, prog="python -m experiments.session_report")
     with cli.exits_on(SessionError):
-        doc = {"what": cfg.what, "machine": cfg.machine, "command": cfg.command, **report(cfg.session)}
+        doc = {"what": cfg.what, "machine": cfg.machine, "command": cfg.command,
+               **({"note": cfg.note} if cfg.note else {}), **report(cfg.session)}
     atomic_io.write_json(cfg.out, doc)
     for model, entry in doc["models"].items():
         for traces, s in entry["summary"].items():
