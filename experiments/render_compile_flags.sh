@@ -23,5 +23,11 @@ for f in "${variants[@]}"; do
     > "$RESULTS/${NAME}_$i.log" 2>&1 &
   i=$((i + 1))
 done
+# What the slow fusion is: the optimized HLO of the render program (jit(render_frames)), as text, from a
+# sixth process that compiles it with the default flags and dumps it (not timed against the others).
+XLA_FLAGS="--xla_dump_to=$RESULTS/${NAME}_dump --xla_dump_hlo_as_text --xla_dump_hlo_module_re=.*render_frames.*" \
+  python -m experiments.render_compile --out "$RESULTS/${NAME}_dump.json" ${BATCH:+--batch "$BATCH"} > "$RESULTS/${NAME}_dump.log" 2>&1 &
 wait
+tar czf "$RESULTS/${NAME}_hlo.tgz" -C "$RESULTS/${NAME}_dump" $(cd "$RESULTS/${NAME}_dump" 2>/dev/null \
+  && ls | grep -E "after_optimizations(\.txt|-buffer-assignment)" | head -4) 2>/dev/null && rm -rf "$RESULTS/${NAME}_dump"
 grep -h "compile_s" "$RESULTS/${NAME}"_*.log
