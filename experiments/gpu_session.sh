@@ -13,7 +13,8 @@
 #             for every trained model, concurrently
 # Logs go to $ROOT/logs; every eval's metrics.json is copied to $ROOT/results/$M-$TRACES.json.
 # JAX's persistent compilation cache (sva_jax/runtime.py) makes reruns skip compilation.
-# VIDEOS=N saves N rollout videos per task and evaluation (0 by default).
+# VIDEOS=N saves N rollout videos per task and evaluation (0 by default). RENDER_DEVICE=cpu renders every
+# frame on the host's CPU (sva_jax.sim.render.RenderDevice), which skips the renderer's GPU compile.
 # PRESET / DEMOS / VALID / IMAGE_SIZE / MAX_EPISODE_STEPS select another preset's data (the CPU test uses tiny).
 set -uo pipefail
 PRESET=${PRESET:-gpu}
@@ -30,6 +31,7 @@ TRAIN_FLAGS=${TRAIN_FLAGS:-}
 EVAL_FLAGS=${EVAL_FLAGS:-}  # extra sva_jax.eval flags (e.g. --seeds 1), for every evaluation
 EVAL_SETS=${EVAL_SETS:-"held_out train"}
 VIDEOS=${VIDEOS:-0}  # rollouts per task each evaluation saves as mp4 (the first of each task, pass or fail)
+RENDER_DEVICE=${RENDER_DEVICE:-default}  # cpu: frames rendered on the host, no GPU compile of the renderer
 mkdir -p "$ROOT/logs" "$ROOT/results"
 export PYTHONUNBUFFERED=1
 stamp() { date +%H:%M:%S; }
@@ -53,7 +55,7 @@ if [[ "${BENCH:-0}" == 1 ]]; then bench_models & bench_pid=$!; fi
 if [[ ! -f "$DATA/generate_report.json" ]]; then
   echo "$(stamp) data: generating into $DATA"
   XLA_PYTHON_CLIENT_MEM_FRACTION=${GEN_MEM_FRACTION:-0.6} python -m sva_jax.data.generate --suite tiny --demos "$DEMOS" --valid "$VALID" --image-size "$IMAGE_SIZE" \
-    --out "$DATA" ${MAX_EPISODE_STEPS:+--max-steps "$MAX_EPISODE_STEPS"} \
+    --out "$DATA" --render-device "$RENDER_DEVICE" ${MAX_EPISODE_STEPS:+--max-steps "$MAX_EPISODE_STEPS"} \
     >"$ROOT/logs/generate.log" 2>&1 || { echo "$(stamp) data: FAILED (see $ROOT/logs/generate.log)"; exit 1; }
   echo "$(stamp) data: done"
 fi
@@ -72,7 +74,7 @@ eval_one() {
   local model=$1 traces=$2 run="$ROOT/$1"
   [[ -f "$ROOT/results/$model-$traces.json" ]] && return 0
   XLA_PYTHON_CLIENT_MEM_FRACTION=$MEM_FRACTION python -m sva_jax.eval --run-dir "$run" --traces "$traces" \
-    --videos-per-task "$VIDEOS" --no-progress $EVAL_FLAGS >>"$ROOT/logs/eval-$model-$traces.log" 2>&1 \
+    --videos-per-task "$VIDEOS" --render-device "$RENDER_DEVICE" --no-progress $EVAL_FLAGS >>"$ROOT/logs/eval-$model-$traces.log" 2>&1 \
     && cp "$run/eval/$traces/metrics.json" "$ROOT/results/$model-$traces.json"
 }
 

@@ -27,6 +27,7 @@ class Args:
     batch: int = 90  # worlds rendered (the held-out evaluation's 6 tasks x 5 traces x 3 seeds)
     chunk: int | None = None  # frames per call of the compiled program (default: render.frame_chunk(), what ships)
     image_size: int = 128
+    render_device: Literal["default", "cpu"] = "default"  # cpu: the host's CPU even on a GPU machine
     out: str | None = None
 
 
@@ -51,14 +52,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ids = [i % len(tasks) for i in range(a.batch)]
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), a.batch), env.task_batch(ids))
     poses = render_lib.Poses.from_data(state.data)
-    frames = render_lib.FrameRenderer(renderer, a.chunk)  # the program every session renders through
+    frames = render_lib.FrameRenderer(renderer, a.chunk, a.render_device)  # what every session renders through
     compile_s = frames.compile()
     frames.render(poses)
     t = time.perf_counter()
     for _ in range(5):
         img = frames.render(poses)
     fps = 5 * a.batch / (time.perf_counter() - t)
-    row = {"variant": a.variant, "device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
+    device = frames.device or jax.devices()[0]
+    row = {"variant": a.variant, "device": str(device.device_kind), "host_cores": os.cpu_count(), "jax": jax.__version__,
            "batch": a.batch, "chunk": frames.chunk, "image_size": a.image_size, "compile_s": compile_s,
            "frames_per_s": fps, "checksum": int(img.astype(np.int64).sum()), "xla_flags": xla_flags}
     print(json.dumps(row), flush=True)

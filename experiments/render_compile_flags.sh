@@ -28,6 +28,10 @@ done
 XLA_FLAGS="--xla_dump_to=$RESULTS/${NAME}_dump --xla_dump_hlo_as_text --xla_dump_hlo_module_re=.*render_frames.*" \
   python -m experiments.render_compile --out "$RESULTS/${NAME}_dump.json" ${BATCH:+--batch "$BATCH"} > "$RESULTS/${NAME}_dump.log" 2>&1 &
 wait
+# The same program on the host's CPU (--render-device cpu), alone on the machine: its compile and frames/s
+# are what a session that renders there pays instead of the GPU compile.
+python -m experiments.render_compile --render-device cpu --out "$RESULTS/${NAME}_host_cpu.json" ${BATCH:+--batch "$BATCH"} \
+  > "$RESULTS/${NAME}_host_cpu.log" 2>&1
 tar czf "$RESULTS/${NAME}_hlo.tgz" -C "$RESULTS/${NAME}_dump" $(cd "$RESULTS/${NAME}_dump" 2>/dev/null \
   && ls | grep -E "after_optimizations(\.txt|-buffer-assignment)" | head -4) 2>/dev/null && rm -rf "$RESULTS/${NAME}_dump"
 grep -h "compile_s" "$RESULTS/${NAME}"_*.log

@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 from conftest import exit_code, truncated_dataset, write_manifest
@@ -144,6 +145,32 @@ def test_generator_and_evaluator_render_through_one_frame_renderer():
         assert isinstance(ours, render_lib.FrameRenderer) and ours.image_shape == (*HW, 3)
     other = harness.scene_env(tuple(tasks), HW, False).frame_renderer()  # no shadows: another program
     assert other is not ours
+
+
+def test_render_device_cpu_reaches_the_frame_renderer_and_renders_the_same_frames(monkeypatch):
+    """--render-device cpu (generator and evaluator) pins the frame program to the host CPU: on a CPU-only
+    machine that is the default's one program; pinned (as on a GPU machine), the same frames; others refused."""
+    from sva_jax.eval import harness
+    from sva_jax.sim import render as render_lib
+    from sva_jax.suite import scenes
+
+    (scene_tasks,) = scenes(get_suite("tiny")).values()
+    env = generate.demo_env(scene_tasks, generate.GenerateConfig(suite="tiny", image_size=HW[0], render_device="cpu"))
+    assert env.config.render_device == "cpu"
+    default = harness.scene_env(tuple(scene_tasks), HW, True).frame_renderer()
+    assert env.frame_renderer() is harness.scene_env(tuple(scene_tasks), HW, True, "cpu").frame_renderer() is default
+    assert default.device is None
+
+    ids = [i % len(scene_tasks) for i in range(3)]  # fewer worlds than a chunk: the padded path
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 3), env.task_batch(ids))
+    poses = render_lib.Poses.from_data(state.data)
+    monkeypatch.setattr(render_lib, "_platform", lambda device: "cpu" if device == "cpu" else None)
+    pinned = render_lib.FrameRenderer(env.renderer, device="cpu")
+    assert pinned.device == jax.devices("cpu")[0] and pinned.chunk == render_lib.FRAME_CHUNK["cpu"]
+    np.testing.assert_array_equal(pinned.render(poses), default.render(poses))
+    monkeypatch.undo()
+    with pytest.raises(ValueError, match="render device must be 'default' or 'cpu', got 'tpu'"):
+        render_lib.FrameRenderer(env.renderer, device="tpu")
 
 
 _COMPILE_RENDER = """

@@ -68,6 +68,9 @@ class GenerateConfig:
     max_steps: int | None = None  # cap on episode length (default: each task's own limit)
     # who demonstrates: the Panda (actions kept), or the floating hand (video and EE track only, no actions)
     embodiment: Literal["panda", "hand"] = "panda"
+    # where the frames are rendered (sim/render.py, RenderDevice): the default backend, or the host CPU,
+    # which skips the renderer's minutes-long GPU compile and is faster overall for a few thousand frames
+    render_device: Literal["default", "cpu"] = "default"
 
     def check(self) -> None:
         """Flag combinations that cannot work (``generate`` calls it; the CLI turns it into exit 2)."""
@@ -201,7 +204,7 @@ def _episode_from(traj: dict, k: int, images: np.ndarray, robot: bool = True) ->
 def demo_env(scene_tasks: Sequence[Task], cfg: GenerateConfig) -> env_lib.TabletopEnv:
     """The env a scene's demos are generated in (its frame renderer is the evaluator's, for the robot)."""
     return env_lib.TabletopEnv(scene_tasks, env_lib.EnvConfig(image_size=(cfg.image_size,) * 2,
-                                                              embodiment=cfg.embodiment))
+                                                              embodiment=cfg.embodiment, render_device=cfg.render_device))
 
 
 def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> dict:

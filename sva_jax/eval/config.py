@@ -37,6 +37,9 @@ class EvalConfig:
     fvd_resamples: int = FVD_RESAMPLES  # bootstrap replicates of the open-loop FVD over windows (0: no FVD interval)
     i3d_weights: str | None = None  # Kinetics-400 I3D checkpoint (.npz / .pt) for FVD; without it the VAE surrogate
     shadows: bool = True  # renderer shadow rays
+    # where the frames are rendered: the default backend, or the host CPU (no minutes-long GPU compile of
+    # the renderer; an evaluation renders a few thousand frames: sim/render.py, RenderDevice)
+    render_device: Literal["default", "cpu"] = "default"
     progress: bool = True  # tqdm bar over replanning steps
 
     def __post_init__(self):

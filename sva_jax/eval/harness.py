@@ -86,9 +86,11 @@ class EvalResults:
 
 
 @functools.lru_cache(maxsize=8)
-def scene_env(tasks: tuple[Task, ...], image_hw: tuple[int, int], shadows: bool = True) -> env_lib.TabletopEnv:
-    """One env per (scene tasks, image size): cached so repeated evaluations reuse its compiled functions."""
-    return env_lib.TabletopEnv(tasks, env_lib.EnvConfig(image_size=tuple(image_hw), render=True, shadows=shadows))
+def scene_env(tasks: tuple[Task, ...], image_hw: tuple[int, int], shadows: bool = True,
+              render_device: str = "default") -> env_lib.TabletopEnv:
+    """One env per (scene tasks, image size, ...): cached so repeated evaluations reuse its compiled functions."""
+    return env_lib.TabletopEnv(tasks, env_lib.EnvConfig(image_size=tuple(image_hw), render=True, shadows=shadows,
+                                                        render_device=render_device))
 
 
 @functools.lru_cache(maxsize=8)
@@ -296,7 +298,7 @@ def _scene_inputs(policy: EvalPolicy, episodes: Sequence[Episode], suite_tasks: 
         members = [i for i, e in enumerate(episodes) if by_name[e.task].scene == scene_name]
         if not members:
             continue
-        env = scene_env(tuple(scene_tasks), policy.image_hw, cfg.shadows)
+        env = scene_env(tuple(scene_tasks), policy.image_hw, cfg.shadows, cfg.render_device)
         task_ids = np.array([env.task_index(episodes[i].task) for i in members], np.int32)
         task_batch = env.task_batch(task_ids.tolist())
         if cfg.max_steps is not None:

@@ -41,6 +41,9 @@ class EnvConfig:
     control: control_lib.ControlConfig = control_lib.ControlConfig()
     shadows: bool = True
     embodiment: str = "panda"  # who acts: the Panda, or "hand" (sva_jax.sim.hand; same actions, no arm)
+    # where frame_renderer's program runs: the default backend, or the host CPU (render.RenderDevice: no
+    # minutes-long GPU compile, for sessions that render thousands of frames, not hundreds of thousands)
+    render_device: str = "default"
 
 
 @jax.tree_util.register_dataclass
@@ -247,7 +250,7 @@ class TabletopEnv:
         uint8), shared with every env of the same scene, image size and shadows, and so one compiled program."""
         from sva_jax.sim import render as render_lib
 
-        return render_lib.frame_renderer(self._renderer())
+        return render_lib.frame_renderer(self._renderer(), device=self.config.render_device)
 
     def _renderer(self):
         if self.renderer is None:

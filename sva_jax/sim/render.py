@@ -44,7 +44,7 @@ import threading
 import time
 import types
 import warnings
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -621,11 +621,25 @@ def _feed(h, x) -> None:
 # small chunk keeps padding cheap where few frames are rendered at a time (the steering page's one world).
 FRAME_CHUNK = {"gpu": 64, "cpu": 8}
 
+# Where the frame program runs: JAX's default backend, or the host's CPU even on a GPU machine. On a GPU
+# the program takes minutes to compile (4.3 min on an H100, 6.7 min on an H200 host: BUILD_NOTES.md, "The
+# `gpu` recipe") and then renders ~49k frames/s; the CPU compiles it in seconds and renders far fewer. So
+# "cpu" wins wherever a process renders fewer frames than a GPU compile's worth (the tiny suite's data
+# and evaluations: thousands), "default" for large generations (LIBERO-90: hundreds of thousands).
+RenderDevice = Literal["default", "cpu"]
+
 
 def frame_chunk(backend: str | None = None) -> int:
     """The chunk of :data:`FRAME_CHUNK` for ``backend`` (default: JAX's default backend)."""
     backend = backend or jax.default_backend()
     return FRAME_CHUNK["cpu" if backend == "cpu" else "gpu"]
+
+
+def _platform(device: RenderDevice) -> str | None:
+    """The JAX platform a :data:`RenderDevice` names (None: the default backend)."""
+    if device not in ("default", "cpu"):
+        raise ValueError(f"render device must be 'default' or 'cpu', got {device!r}")
+    return None if device == "default" or jax.default_backend() == "cpu" else "cpu"
 
 
 class FrameRenderer:
@@ -640,8 +654,10 @@ class FrameRenderer:
     the same program). Get the shared instance with :func:`frame_renderer`.
     """
 
-    def __init__(self, renderer: Renderer, chunk: int | None = None):
-        self.chunk = int(chunk or frame_chunk())
+    def __init__(self, renderer: Renderer, chunk: int | None = None, device: RenderDevice = "default"):
+        platform = _platform(device)
+        self.device = jax.devices(platform)[0] if platform else None  # None: wherever JAX puts arrays
+        self.chunk = int(chunk or frame_chunk(platform))
         self.image_shape = (renderer.config.height, renderer.config.width, 3)
 
         def render_frames(poses: Poses) -> Array:  # a named program: jit(render_frames) in compile logs
@@ -649,6 +665,9 @@ class FrameRenderer:
 
         self.program = jax.jit(render_frames)
         self._spec = renderer.pose_spec(self.chunk)
+        if self.device is not None:  # compiled for, and fed on, that device
+            sharding = jax.sharding.SingleDeviceSharding(self.device)
+            self._spec = Poses(*(jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding) for x in self._spec))
         self._executable = None
         self._lock = threading.Lock()  # the steering page renders from request and worker threads
 
@@ -675,6 +694,8 @@ class FrameRenderer:
         previous = None
         for lo in range(0, n, self.chunk):
             part = Poses(*(_pad_rows(x[lo : lo + self.chunk], self.chunk) for x in poses))
+            if self.device is not None:
+                part = jax.device_put(part, self.device)
             current = (lo, self._executable(part))
             if previous is not None:
                 _copy_chunk(out, *previous)
@@ -697,19 +718,20 @@ def _copy_chunk(out: np.ndarray, lo: int, frames: Array) -> None:
     out[lo : lo + k] = np.asarray(frames)[:k]
 
 
-_FRAME_RENDERERS: collections.OrderedDict[tuple[str, int], FrameRenderer] = collections.OrderedDict()
+_FRAME_RENDERERS: collections.OrderedDict[tuple[str, int, str], FrameRenderer] = collections.OrderedDict()
 _FRAME_RENDERERS_MAX = 16
 _FRAME_RENDERERS_LOCK = threading.Lock()
 
 
-def frame_renderer(renderer: Renderer, chunk: int | None = None) -> FrameRenderer:
-    """The process's :class:`FrameRenderer` for what ``renderer`` draws: renderers with equal constants
-    (the generator's env and the evaluator's of one scene) share one jitted function and executable."""
-    key = (renderer.fingerprint, int(chunk or frame_chunk()))
+def frame_renderer(renderer: Renderer, chunk: int | None = None, device: RenderDevice = "default") -> FrameRenderer:
+    """The process's :class:`FrameRenderer` for what ``renderer`` draws on ``device``: renderers with equal
+    constants (the generator's env and the evaluator's of one scene) share one jitted function and executable."""
+    platform = _platform(device)  # "cpu" on a CPU-only machine is the default: one program, not two
+    key = (renderer.fingerprint, int(chunk or frame_chunk(platform)), "cpu" if platform else "default")
     with _FRAME_RENDERERS_LOCK:
         found = _FRAME_RENDERERS.get(key)
         if found is None:
-            found = _FRAME_RENDERERS[key] = FrameRenderer(renderer, key[1])
+            found = _FRAME_RENDERERS[key] = FrameRenderer(renderer, key[1], key[2])
             if len(_FRAME_RENDERERS) > _FRAME_RENDERERS_MAX:
                 _FRAME_RENDERERS.popitem(last=False)
         _FRAME_RENDERERS.move_to_end(key)
