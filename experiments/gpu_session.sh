@@ -31,7 +31,10 @@ TRAIN_FLAGS=${TRAIN_FLAGS:-}
 EVAL_FLAGS=${EVAL_FLAGS:-}  # extra sva_jax.eval flags (e.g. --seeds 1), for every evaluation
 EVAL_SETS=${EVAL_SETS:-"held_out train"}
 VIDEOS=${VIDEOS:-0}  # rollouts per task each evaluation saves as mp4 (the first of each task, pass or fail)
-RENDER_DEVICE=${RENDER_DEVICE:-default}  # cpu: frames rendered on the host, no GPU compile of the renderer
+RENDER_DEVICE=${RENDER_DEVICE:-default}  # cpu: frames rendered on the host, no GPU compile of the renderer;
+# auto: cpu where the host renders >= $CPU_RENDER_FPS frames/s (measured first, ~20 s), i.e. a session's
+# ~25,000 frames in under 3 minutes, less than the renderer's GPU compile (4.3 min H100, 6.7 min H200)
+CPU_RENDER_FPS=${CPU_RENDER_FPS:-150}
 mkdir -p "$ROOT/logs" "$ROOT/results"
 export PYTHONUNBUFFERED=1
 stamp() { date +%H:%M:%S; }
@@ -51,6 +54,15 @@ bench_models() {  # train-step benchmark with and without the latent cache, whil
 }
 bench_pid=
 if [[ "${BENCH:-0}" == 1 ]]; then bench_models & bench_pid=$!; fi
+
+if [[ "$RENDER_DEVICE" == auto ]]; then
+  [[ -f "$ROOT/results/render_host_cpu.json" ]] || python -m experiments.render_compile --render-device cpu --batch 64 \
+    --out "$ROOT/results/render_host_cpu.json" >"$ROOT/logs/render_host_cpu.log" 2>&1
+  fps=$(python -c "import json, sys; print(int(json.load(open(sys.argv[1]))[-1]['frames_per_s']))" \
+    "$ROOT/results/render_host_cpu.json" 2>/dev/null || echo 0)
+  RENDER_DEVICE=default; (( fps >= CPU_RENDER_FPS )) && RENDER_DEVICE=cpu
+  echo "$(stamp) render device: $RENDER_DEVICE (the host CPU renders $fps frames/s; cpu from $CPU_RENDER_FPS)"
+fi
 
 if [[ ! -f "$DATA/generate_report.json" ]]; then
   echo "$(stamp) data: generating into $DATA"
