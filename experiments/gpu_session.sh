@@ -57,7 +57,7 @@ if [[ "${BENCH:-0}" == 1 ]]; then bench_models & bench_pid=$!; fi
 
 if [[ "$RENDER_DEVICE" == auto ]]; then
   [[ -f "$ROOT/results/render_host_cpu.json" ]] || python -m experiments.render_compile --render-device cpu --batch 64 \
-    --out "$ROOT/results/render_host_cpu.json" >"$ROOT/logs/render_host_cpu.log" 2>&1
+    --image-size "$IMAGE_SIZE" --out "$ROOT/results/render_host_cpu.json" >"$ROOT/logs/render_host_cpu.log" 2>&1
   fps=$(python -c "import json, sys; print(int(json.load(open(sys.argv[1]))[-1]['frames_per_s']))" \
     "$ROOT/results/render_host_cpu.json" 2>/dev/null || echo 0)
   RENDER_DEVICE=default; (( fps >= CPU_RENDER_FPS )) && RENDER_DEVICE=cpu

@@ -308,6 +308,7 @@ def test_gpu_session_script_trains_evaluates_and_resumes_on_the_tiny_preset(data
     out.mkdir()
     shutil.copytree(data_dir, data)  # the generator finds every file complete and only writes its report
     env = dict(os.environ, PRESET="tiny", ROOT=str(root), DATA=data, DEMOS="3", VALID="1", IMAGE_SIZE="16",
+               RENDER_DEVICE="auto", CPU_RENDER_FPS="1",  # the host's render rate measured, the CPU chosen
                MAX_EPISODE_STEPS=str(MAX_STEPS), MODELS="sva", EVAL_SETS="held_out", VIDEOS="1",
                TRAIN_FLAGS="--vae-stage.steps 2 --pretrain.steps 2 --finetune.steps 2",
                EVAL_FLAGS="--seeds 1 --max-steps 16 --windows 8", PYTHONPATH=REPO,
@@ -315,6 +316,7 @@ def test_gpu_session_script_trains_evaluates_and_resumes_on_the_tiny_preset(data
     first = _session(env)
     assert first.returncode == 0, first.stdout + first.stderr[-3000:]
     assert "data: done" in first.stdout and "train sva: done" in first.stdout and "eval sva --traces held_out: done" in first.stdout
+    assert "render device: cpu (the host CPU renders" in first.stdout, first.stdout
     metrics = json.load(open(root / "results" / "sva-held_out.json"))
     assert metrics["metrics"]["episodes"] == len(TASKS)  # one valid demo per task x --seeds 1 (EVAL_FLAGS)
     videos = sorted(os.listdir(root / "sva" / "eval" / "held_out" / "videos"))
@@ -337,4 +339,5 @@ def test_gpu_session_script_trains_evaluates_and_resumes_on_the_tiny_preset(data
     doc = json.load(open(tmp_path / "r.json"))
     assert set(doc["models"]["sva"]["stages"]) == {"vae", "pretrain", "finetune"}
     assert doc["models"]["sva"]["summary"]["held_out"]["episodes"] == len(TASKS)
+    assert doc["models"]["sva"]["eval"]["held_out"]["config"]["render_device"] == "cpu"
     assert set(doc["generate"]["tasks"]) == {t.name for t in TASKS}  # the data's report came back with the results
