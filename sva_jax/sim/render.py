@@ -40,6 +40,7 @@ import collections
 import dataclasses
 import functools
 import hashlib
+import os
 import threading
 import time
 import types
@@ -642,6 +643,14 @@ def _platform(device: RenderDevice) -> str | None:
     return None if device == "default" or jax.default_backend() == "cpu" else "cpu"
 
 
+def _host_cpu():
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError as err:  # JAX_PLATFORMS without cpu: that backend is never started
+        raise ValueError(f"render device 'cpu' needs JAX's CPU backend, which is not started here "
+                         f"(JAX_PLATFORMS={os.environ.get('JAX_PLATFORMS', '')!r}: add cpu) ({err})") from None
+
+
 class FrameRenderer:
     """RGB frames of any number of worlds' :class:`Poses` through ONE compiled program of one shape.
 
@@ -656,7 +665,7 @@ class FrameRenderer:
 
     def __init__(self, renderer: Renderer, chunk: int | None = None, device: RenderDevice = "default"):
         platform = _platform(device)
-        self.device = jax.devices(platform)[0] if platform else None  # None: wherever JAX puts arrays
+        self.device = _host_cpu() if platform else None  # None: wherever JAX puts arrays
         self.chunk = int(chunk or frame_chunk(platform))
         self.image_shape = (renderer.config.height, renderer.config.width, 3)
 
