@@ -77,8 +77,6 @@ def report(session: str) -> dict:
     for config in sorted(glob.glob(os.path.join(session, "*", "config.json"))):
         model_dir = os.path.dirname(config)
         model = os.path.basename(model_dir)
-        if model in ("logs", "results"):
-            continue
         entry: dict = {"stages": {}, "eval": {}, "summary": {}}
         for done in sorted(glob.glob(os.path.join(model_dir, "*", "done.json"))):
             entry["stages"][os.path.basename(os.path.dirname(done))] = _load(done)

@@ -47,7 +47,7 @@ from sva_jax.sim import env as env_lib
 from sva_jax.sim import expert as expert_lib
 from sva_jax.sim import rollout
 from sva_jax.sim import scene as scene_lib
-from sva_jax.sim.render import FrameRenderer, Poses
+from sva_jax.sim.render import FrameRenderer, Poses, RenderDevice
 from sva_jax.suite import get_suite, scenes
 from sva_jax.suite.task import Task
 
@@ -70,7 +70,7 @@ class GenerateConfig:
     embodiment: Literal["panda", "hand"] = "panda"
     # where the frames are rendered (sim/render.py, RenderDevice): the default backend, or the host CPU,
     # which skips the renderer's minutes-long GPU compile and is faster overall for a few thousand frames
-    render_device: Literal["default", "cpu"] = "default"
+    render_device: RenderDevice = "default"
 
     def check(self) -> None:
         """Flag combinations that cannot work (``generate`` calls it; the CLI turns it into exit 2)."""

@@ -6,6 +6,7 @@ import dataclasses
 from typing import Literal
 
 from sva_jax.metrics.video import FVD_RESAMPLES
+from sva_jax.sim.render import RenderDevice
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,7 +40,7 @@ class EvalConfig:
     shadows: bool = True  # renderer shadow rays
     # where the frames are rendered: the default backend, or the host CPU (no minutes-long GPU compile of
     # the renderer; an evaluation renders a few thousand frames: sim/render.py, RenderDevice)
-    render_device: Literal["default", "cpu"] = "default"
+    render_device: RenderDevice = "default"
     progress: bool = True  # tqdm bar over replanning steps
 
     def __post_init__(self):
