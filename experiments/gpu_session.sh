@@ -38,6 +38,8 @@ CPU_RENDER_FPS=${CPU_RENDER_FPS:-150}
 mkdir -p "$ROOT/logs" "$ROOT/results"
 export PYTHONUNBUFFERED=1
 stamp() { date +%H:%M:%S; }
+echo "$(stamp) start: PRESET=$PRESET DEMOS=$DEMOS IMAGE_SIZE=$IMAGE_SIZE MODELS=\"$MODELS\" RENDER_DEVICE=$RENDER_DEVICE" \
+  "TRAIN_FLAGS=\"$TRAIN_FLAGS\" EVAL_FLAGS=\"$EVAL_FLAGS\""  # the end-to-end time runs from this line
 
 # Every declared dependency first: a machine without one stops here, not after its data generation.
 deps=$(python -m experiments.check_deps --optional imageio-ffmpeg) || { echo "$(stamp) dependencies: FAILED"; echo "$deps"; exit 1; }

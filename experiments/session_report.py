@@ -62,6 +62,21 @@ def summary(metrics: dict) -> dict:
             **{k: ol[k] for k in ("action_mse", "psnr_db", "ssim") if k in ol}}
 
 
+def elapsed(lines: Sequence[str]) -> dict:
+    """Seconds from the session log's first timestamped line to each later one (``HH:MM:SS text``; a
+    session that passes midnight counts on), the end-to-end time being the last line's."""
+    out, first, day, last = {}, None, 0, None
+    for line in lines:
+        h, m, sec = (int(v) for v in line[:8].split(":"))
+        t = h * 3600 + m * 60 + sec
+        if last is not None and t < last:
+            day += 86400
+        last, t = t, t + day
+        first = t if first is None else first
+        out[line[9:]] = t - first
+    return {"from": lines[0][9:], "seconds": out} if lines else {}
+
+
 def report(session: str) -> dict:
     """Everything under ``session`` the report holds (see the module docstring)."""
     if not os.path.isdir(os.path.join(session, "results")):
@@ -74,6 +89,7 @@ def report(session: str) -> dict:
     if os.path.isfile(log):
         with open(log) as f:
             doc["session_log"] = [line.rstrip("\n") for line in f if line[:2].isdigit() and line[2:3] == ":"]
+        doc["session_elapsed"] = elapsed(doc["session_log"])
     for config in sorted(glob.glob(os.path.join(session, "*", "config.json"))):
         model_dir = os.path.dirname(config)
         model = os.path.basename(model_dir)

@@ -63,6 +63,7 @@ class DataConfig:
     chunk: int = 16  # actions per window
     # the paper's variable-length traces, or the ablation (also --trace-span)
     trace_span: Annotated[Literal["variable", "fixed"], tyro.conf.arg(aliases=("--trace-span",))] = "variable"
+    trace_thickness: int | None = None  # trace line width in pixels (None: data.traces.default_thickness, 3 at 128)
     num_workers: int = 4  # loader threads
     prefetch: int = 4  # batches prepared ahead
 

@@ -325,7 +325,9 @@ def test_gpu_session_script_trains_evaluates_and_resumes_on_the_tiny_preset(data
     again = _session(env)  # every step's output exists: nothing runs again
     assert again.returncode == 0 and "data:" not in again.stdout, again.stdout
     assert {p.name: p.read_text() for p in (root / "logs").iterdir()} == logs
-    polled = _session(dict(env, OUT=str(out), LOG=str(tmp_path / "session.log")), "1", script="poll_session.sh")
+    log = tmp_path / "gpu_session.log"  # where a device launch sends the session's lines (experiments/README.md)
+    log.write_text(first.stdout)
+    polled = _session(dict(env, OUT=str(out), LOG=str(log)), "1", script="poll_session.sh")
     assert polled.returncode == 0, polled.stderr
     names = tarfile.open(out / "session.tgz").getnames()
     assert "results/sva-held_out.json" in names and any(n.endswith(".mp4") for n in names), names
@@ -338,6 +340,10 @@ def test_gpu_session_script_trains_evaluates_and_resumes_on_the_tiny_preset(data
     session_report.main([str(unpacked), "--machine", "cpu", "--command", "test", "--out", str(tmp_path / "r.json")])
     doc = json.load(open(tmp_path / "r.json"))
     assert set(doc["models"]["sva"]["stages"]) == {"vae", "pretrain", "finetune"}
+    assert doc["session_elapsed"]["from"].startswith("start: PRESET=tiny")
+    seconds = doc["session_elapsed"]["seconds"]
+    assert list(seconds.values()) == sorted(seconds.values()) and "train sva: done" in seconds
+    assert session_report.elapsed(["23:59:58 a", "00:00:03 b"])["seconds"] == {"a": 0, "b": 5}
     assert doc["models"]["sva"]["summary"]["held_out"]["episodes"] == len(TASKS)
     assert doc["models"]["sva"]["eval"]["held_out"]["config"]["render_device"] == "cpu"
     assert set(doc["generate"]["tasks"]) == {t.name for t in TASKS}  # the data's report came back with the results

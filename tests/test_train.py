@@ -83,7 +83,9 @@ def test_all_stages_run_and_record(full_run):
         done = checkpoint.stage_done(run_dir, stage)
         assert done is not None and done["step"] == cfg.stage_config(stage).steps
     assert results["vae"]["latent_scale"] > 0
-    assert np.isfinite(results["finetune"]["metrics"]["valid_action_mse"])
+    finetune = results["finetune"]["metrics"]
+    assert np.isfinite(finetune["valid_action_mse"]) and np.isfinite(finetune["valid_joint_action_mse"])
+    assert "valid_action_mse" not in results["pretrain"]["metrics"]  # video only: no actions to score
     assert os.path.exists(os.path.join(run_dir, "action_stats.json"))
     step, state, ema, extra = _final(run_dir)
     assert step == 6 and int(state["step"]) == 6
@@ -99,6 +101,35 @@ def test_all_stages_run_and_record(full_run):
     diffs = jax.tree.leaves(jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
                                          state["params"], ema))
     assert max(diffs) > 0
+
+
+def test_held_out_action_mse_scores_the_executed_actions_not_the_joint_ones():
+    """valid_action_mse comes from the policy-mode predictor the evaluator executes; the actions sampled
+    jointly with the video are reported apart (they were 6x worse on the gpu preset)."""
+    rng = np.random.default_rng(0)
+    targets = rng.uniform(-1, 1, (3, 4, 7)).astype(np.float32)
+    batch = {"history": np.zeros((3, 2, 8, 8, 3), np.float32), "trace": np.zeros((3, 8, 8, 3), np.float32),
+             "future": np.zeros((3, 2, 8, 8, 3), np.float32), "language_id": np.zeros(3, np.int32),
+             "actions": targets, "has_actions": np.array([True, True, False]),
+             "action_mask": np.array([[True] * 4, [True, True, False, False], [True] * 4])}
+    program = programs.Program(stage="finetune", init=None, loss=None, model_inputs=None, sources=(),
+                               windows_per_batch=3, tokens_per_sample=1, text=np.zeros((1, 4), np.float32))
+
+    def act(ema, frozen, history, trace, lang, key):  # exact on the labelled steps
+        return jnp.asarray(targets), None
+
+    def video(ema, frozen, history, trace, lang, key):
+        return jnp.zeros_like(targets), jnp.zeros((3, 2, 8, 8, 3))
+
+    cfg = config_lib.preset("tiny")
+    metrics, image = trainer.evaluate_policy(cfg, program, act, video, None, None, batch)
+    labelled = batch["action_mask"] & batch["has_actions"][:, None]
+    assert metrics["valid_action_mse"] == 0.0 and metrics["valid_windows"] == 3
+    expected = float((np.square(targets).mean(-1) * labelled).sum() / labelled.sum())
+    assert metrics["valid_joint_action_mse"] == pytest.approx(expected, rel=1e-6)
+    assert image is not None and np.isfinite(metrics["valid_video_psnr"])
+    metrics, image = trainer.evaluate_policy(cfg, program, act, None, None, None, batch)
+    assert image is None and set(metrics) == {"valid_windows", "valid_action_mse"}
 
 
 def test_mcap_log_has_losses_and_samples(full_run):
@@ -189,6 +220,22 @@ def test_cli_parses_presets_and_aliases():
     assert parse(["--model", "dp_tr", "--data.chunk", "8"]).model_config().horizon == 8
     for name in config_lib.PRESETS:
         config_lib.preset(name).check()
+
+
+def test_trace_thickness_flag_reaches_the_windows_the_policy_sees():
+    """--data.trace-thickness draws the trace images of training windows at that width, and the window
+    spec the evaluator and the steering page render with (policy.json's "window") carries it."""
+    from sva_jax.data import traces, windows
+
+    thick = programs.window_spec(parse(["--preset", "tiny", "--data.trace-thickness", "4"]))
+    default = programs.window_spec(parse(["--preset", "tiny"]))
+    assert thick.trace_thickness == 4 and default.trace_thickness is None
+    points = np.array([[2.0, 8.0], [14.0, 8.0]])
+    wide, narrow = (traces.render_uint8(points, 16, 16, s.trace_thickness) for s in (thick, default))
+    assert (wide.max(-1) > 0).sum() > (narrow.max(-1) > 0).sum()
+    assert config_lib.from_json(config_lib.to_json(thick), windows.WindowSpec) == thick
+    with pytest.raises(ValueError, match="trace_thickness"):
+        dataclasses.replace(thick, trace_thickness=0)
 
 
 @pytest.mark.parametrize("argv", [

@@ -54,6 +54,8 @@ class WindowSpec:
             raise ValueError(f"history, future, stride and chunk must all be >= 1, got {self}")
         if self.trace_span not in ("variable", "fixed"):
             raise ValueError(f"trace_span must be 'variable' or 'fixed', got {self.trace_span!r}")
+        if self.trace_thickness is not None and self.trace_thickness < 1:
+            raise ValueError(f"trace_thickness must be >= 1 pixel (or None), got {self.trace_thickness}")
 
 
 def anchors(num_steps: int, spec: WindowSpec) -> np.ndarray:

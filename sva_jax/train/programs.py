@@ -92,7 +92,8 @@ def data_files(cfg: TrainConfig) -> DataFiles:
 def window_spec(cfg: TrainConfig) -> windows.WindowSpec:
     d = cfg.data
     return windows.WindowSpec(history=d.history, future=d.future, stride=d.stride, chunk=d.chunk,
-                              trace_span=d.trace_span, image_hw=(d.image_size, d.image_size))
+                              trace_span=d.trace_span, image_hw=(d.image_size, d.image_size),
+                              trace_thickness=d.trace_thickness)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -207,26 +207,37 @@ def evaluate_vae(cfg: TrainConfig, ema: Any, batch: dict, train_frames: np.ndarr
     return metrics, {"latent_scale": measure_latent_scale(cfg, ema, train_frames), "samples": samples}
 
 
-def evaluate_policy(cfg: TrainConfig, program: programs.Program, predict: Callable, ema: Any, frozen: Any,
-                    batch: dict) -> tuple[dict, np.ndarray | None]:
+def evaluate_policy(cfg: TrainConfig, program: programs.Program, act: Callable, video: Callable | None, ema: Any,
+                    frozen: Any, batch: dict) -> tuple[dict, np.ndarray | None]:
     """Held-out action MSE (normalized) and, for video models, PSNR of predicted future frames.
 
-    ``predict``: :func:`sva_jax.train.policy.batch_predictor` of the program's setup.
+    ``act`` / ``video``: :func:`sva_jax.train.policy.batch_predictor` of the program's setup without and with
+    video (``video`` None for a family without a video head). ``valid_action_mse`` is the MSE of ``act``'s
+    actions, the ones the evaluator executes (SVA's policy mode); a video model's jointly predicted actions
+    (video and actions denoised together) are ``valid_joint_action_mse``, a different sampler whose error was
+    6x the policy mode's on the `gpu` preset (BUILD_NOTES.md, "The `gpu` recipe").
     """
     lang = program.text[batch["language_id"]]
-    actions, future = predict(ema, frozen, batch["history"], batch["trace"], lang, jax.random.PRNGKey(cfg.seed + 1))
-    metrics: dict = {}
-    if batch["has_actions"].any():
-        valid = batch["action_mask"] & batch["has_actions"][:, None]
+    key_act, key_video = jax.random.split(jax.random.PRNGKey(cfg.seed + 1))
+    metrics: dict = {"valid_windows": int(len(batch["history"]))}
+    labelled = batch["action_mask"] & batch["has_actions"][:, None]
+
+    def mse(actions) -> float:
         err = np.square(np.asarray(actions) - batch["actions"]).mean(-1)
-        metrics["valid_action_mse"] = float((err * valid).sum() / max(valid.sum(), 1))
-    image = None
-    if future is not None:
-        future = np.asarray(future)
-        metrics["valid_video_psnr"] = float(video_metrics.psnr(_unit(future), _unit(batch["future"])))
-        n = min(4, len(future))
-        image = _grid([batch["history"][:n, -1], *[np.clip(future[:n, k], -1, 1) for k in range(future.shape[1])],
-                       *[batch["future"][:n, k] for k in range(future.shape[1])]])
+        return float((err * labelled).sum() / max(labelled.sum(), 1))
+
+    if labelled.any():
+        metrics["valid_action_mse"] = mse(act(ema, frozen, batch["history"], batch["trace"], lang, key_act)[0])
+    if video is None:
+        return metrics, None
+    joint, future = video(ema, frozen, batch["history"], batch["trace"], lang, key_video)
+    if labelled.any():
+        metrics["valid_joint_action_mse"] = mse(joint)
+    future = np.asarray(future)
+    metrics["valid_video_psnr"] = float(video_metrics.psnr(_unit(future), _unit(batch["future"])))
+    n = min(4, len(future))
+    image = _grid([batch["history"][:n, -1], *[np.clip(future[:n, k], -1, 1) for k in range(future.shape[1])],
+                   *[batch["future"][:n, k] for k in range(future.shape[1])]])
     return metrics, image
 
 
@@ -369,8 +380,9 @@ def _held_out_probe(ctx: StageContext, stage: str, program: programs.Program) ->
                                                 16 if stage == "vae" else 8, actionless=not robot))
     if stage == "vae":
         return lambda ema, frozen: vae_probe(cfg, ema, batch())
-    predict = policy_lib.batch_predictor(program.setup, with_video=True)
-    return lambda ema, frozen: evaluate_policy(cfg, program, predict, ema, frozen, batch())
+    act = policy_lib.batch_predictor(program.setup, with_video=False)
+    video = policy_lib.batch_predictor(program.setup, with_video=True) if cfg.family.predict_video else None
+    return lambda ema, frozen: evaluate_policy(cfg, program, act, video, ema, frozen, batch())
 
 
 def _restore(run: _StageRun) -> None:
