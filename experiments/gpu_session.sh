@@ -16,6 +16,8 @@
 # VIDEOS=N saves N rollout videos per task and evaluation (0 by default). RENDER_DEVICE=cpu renders every
 # frame on the host's CPU (sva_jax.sim.render.RenderDevice), which skips the renderer's GPU compile.
 # PRESET / DEMOS / VALID / IMAGE_SIZE / MAX_EPISODE_STEPS select another preset's data (the CPU test uses tiny).
+# Training gets --data.image-size $IMAGE_SIZE (frames are not resized behind the model's back); another size
+# needs the model's sizes in TRAIN_FLAGS too (64: --vae.image-size 64 --vae.ch-mult 1 1 2 4 --dp.crop-size 58).
 set -uo pipefail
 PRESET=${PRESET:-gpu}
 DEMOS=${DEMOS:-50}
@@ -80,7 +82,7 @@ train_one() {
   [[ -f "$run/config.json" ]] && resume=(--resume)
   [[ -f "$run/finetune/done.json" ]] && return 0
   XLA_PYTHON_CLIENT_MEM_FRACTION=$MEM_FRACTION python -m sva_jax.train --preset "$PRESET" --model "$model" \
-    --run-dir "$run" --data.data-dir "$DATA" --time-limit-s "$TIME_LIMIT_S" "${resume[@]}" $TRAIN_FLAGS \
+    --run-dir "$run" --data.data-dir "$DATA" --data.image-size "$IMAGE_SIZE" --time-limit-s "$TIME_LIMIT_S" "${resume[@]}" $TRAIN_FLAGS \
     >>"$ROOT/logs/train-$model.log" 2>&1
 }
 
