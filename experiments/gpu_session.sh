@@ -13,8 +13,8 @@
 #             for every trained model, concurrently
 # Logs go to $ROOT/logs; every eval's metrics.json is copied to $ROOT/results/$M-$TRACES.json.
 # JAX's persistent compilation cache (sva_jax/runtime.py) makes reruns skip compilation.
-# VIDEOS=N saves N rollout videos per task and evaluation (0 by default). RENDER_DEVICE=cpu renders every
-# frame on the host's CPU (sva_jax.sim.render.RenderDevice), which skips the renderer's GPU compile.
+# VIDEOS=N saves N rollout videos per task and evaluation (0 by default). RENDER_DEVICE (auto by default,
+# below) chooses where every frame is rendered (sva_jax.sim.render.RenderDevice): cpu skips the GPU compile.
 # PRESET / DEMOS / VALID / IMAGE_SIZE / MAX_EPISODE_STEPS select another preset's data (the CPU test uses tiny).
 # Training gets --data.image-size $IMAGE_SIZE (frames are not resized behind the model's back); another size
 # needs the model's sizes in TRAIN_FLAGS too (64: --vae.image-size 64 --vae.ch-mult 1 1 2 4 --dp.crop-size 58).
@@ -33,9 +33,11 @@ TRAIN_FLAGS=${TRAIN_FLAGS:-}
 EVAL_FLAGS=${EVAL_FLAGS:-}  # extra sva_jax.eval flags (e.g. --seeds 1), for every evaluation
 EVAL_SETS=${EVAL_SETS:-"held_out train"}
 VIDEOS=${VIDEOS:-0}  # rollouts per task each evaluation saves as mp4 (the first of each task, pass or fail)
-RENDER_DEVICE=${RENDER_DEVICE:-default}  # cpu: frames rendered on the host, no GPU compile of the renderer;
+RENDER_DEVICE=${RENDER_DEVICE:-auto}  # cpu: frames rendered on the host, no GPU compile of the renderer;
 # auto: cpu where the host renders >= $CPU_RENDER_FPS frames/s (measured first, ~20 s), i.e. a session's
-# ~25,000 frames in under 3 minutes, less than the renderer's GPU compile (4.3 min H100, 6.7 min H200)
+# ~25,000 frames in under 3 minutes, less than the renderer's GPU compile (4.3 min H100, 6.7 min H200);
+# an H200 host's 16 cores rendered 299 frames/s, and the full recipe ran in 17 min 40 s (BUILD_NOTES.md).
+# default: the default backend (the GPU), its render compile paid once per machine
 CPU_RENDER_FPS=${CPU_RENDER_FPS:-150}
 mkdir -p "$ROOT/logs" "$ROOT/results"
 export PYTHONUNBUFFERED=1
