@@ -80,3 +80,18 @@ def test_check_deps_refuses_an_unreadable_pyproject_in_one_line(tmp_path, capsys
         check_deps.main(["--pyproject", str(tmp_path / "pyproject.toml")])
     err = capsys.readouterr().err.splitlines()
     assert exit_.value.code == 2 and len(err) == 1 and "project.dependencies: cannot be read" in err[0], err
+
+
+def test_a_refused_command_prints_only_its_error_line():
+    """mujoco-mjx's notice about its absent Warp backend ("Failed to import warp") does not reach the user:
+    a bad flag in a fresh process gives one error line on stderr and nothing on stdout, exit 2."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    done = subprocess.run([sys.executable, "-m", "sva_jax.data.generate", "--demos", "3", "--out", "unused"],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 2
+    assert done.stdout == "", done.stdout
+    assert done.stderr.strip().splitlines() == ["error: --valid (5) must be at least 1 and smaller than --demos (3)"]

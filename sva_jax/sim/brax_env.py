@@ -33,6 +33,7 @@ from typing import Any, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from sva_jax.sim import _mjx  # noqa: F401  (first: brax imports mujoco.mjx, whose Warp notice _mjx drops)
 from brax.envs import base as brax_base
 
 from sva_jax.sim import control as control_lib

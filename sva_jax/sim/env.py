@@ -19,7 +19,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from sva_jax.sim import camera as camera_lib
 from sva_jax.sim import control as control_lib
@@ -27,6 +26,7 @@ from sva_jax.sim import geometry
 from sva_jax.sim import hand as hand_lib
 from sva_jax.sim import predicates
 from sva_jax.sim import scene as scene_lib
+from sva_jax.sim._mjx import mjx
 from sva_jax.suite import categories
 from sva_jax.suite.task import Task, support_height
 
