@@ -31,6 +31,7 @@ from sva_jax.data import hdf5, windows
 from sva_jax.data import latents as latents_lib
 from sva_jax.data.loader import Loader, Source, images_to_float
 from sva_jax.logging.mcap_log import McapLogger
+from sva_jax.metrics import action as action_metrics
 from sva_jax.metrics import video as video_metrics
 from sva_jax.models import vae as vae_lib
 from sva_jax.suite import get_suite
@@ -219,12 +220,11 @@ def evaluate_policy(cfg: TrainConfig, program: programs.Program, act: Callable, 
     """
     lang = program.text[batch["language_id"]]
     key_act, key_video = jax.random.split(jax.random.PRNGKey(cfg.seed + 1))
-    metrics: dict = {"valid_windows": int(len(batch["history"]))}
+    metrics: dict = {"valid_windows": len(batch["history"])}
     labelled = batch["action_mask"] & batch["has_actions"][:, None]
 
-    def mse(actions) -> float:
-        err = np.square(np.asarray(actions) - batch["actions"]).mean(-1)
-        return float((err * labelled).sum() / max(labelled.sum(), 1))
+    def mse(actions) -> float:  # the evaluator's open-loop action MSE, on this batch's labelled steps
+        return float(action_metrics.action_mse(actions, batch["actions"], labelled)["mse"])
 
     if labelled.any():
         metrics["valid_action_mse"] = mse(act(ema, frozen, batch["history"], batch["trace"], lang, key_act)[0])
