@@ -343,6 +343,10 @@ def test_held_out_run_writes_every_output(bundle_run):
     assert "**overall**" in report and FVD_SURROGATE_NAME in report
     timing = doc["timing"]  # compile timed apart from the rollouts; every executed step counted
     assert timing["compile_s"] > 0 and timing["run_s"] > 0 and timing["worlds"] == len(TASKS)
+    programs = timing["compile_programs_s"]  # each program's compile apart; they add up to the total
+    assert set(programs) == {"render", "start", "replan"} and min(programs.values()) >= 0
+    assert sum(programs.values()) == pytest.approx(timing["compile_s"])
+    assert timing["compile_max_program_s"] == pytest.approx(max(programs.values()))  # one scene here
     assert timing["control_steps"] == len(TASKS) * LIMIT
     assert timing["episodes_per_s"] == pytest.approx(len(TASKS) / timing["run_s"])
     assert "after" in report and "episodes/s" in report

@@ -238,6 +238,19 @@ def test_trace_thickness_flag_reaches_the_windows_the_policy_sees():
         dataclasses.replace(thick, trace_thickness=0)
 
 
+def test_action_pad_flag_reaches_the_windows():
+    """--data.action-pad picks what a chunk holds past its demo's end; "hold" (stay still) by default, and
+    a policy.json written before the field existed reads as the default."""
+    from sva_jax.data import windows
+
+    assert programs.window_spec(parse(["--preset", "tiny"])).action_pad == "hold"
+    repeat = programs.window_spec(parse(["--preset", "tiny", "--data.action-pad", "repeat"]))
+    assert repeat.action_pad == "repeat"
+    assert config_lib.from_json(config_lib.to_json(repeat), windows.WindowSpec) == repeat
+    old = {k: v for k, v in config_lib.to_json(repeat).items() if k != "action_pad"}
+    assert config_lib.from_json(old, windows.WindowSpec).action_pad == "hold"
+
+
 @pytest.mark.parametrize("argv", [
     ["--sva.n-history", "3"], ["--sva.trace-mode", "none"], ["--sva.compute-dtype", "bfloat16"],
     ["--dp.cond-mode", "trace"], ["--dp.horizon", "8"],  # filled in from data / model / bf16: not flags

@@ -56,7 +56,16 @@ def test_window_shapes_frames_and_action_padding(robot):
         assert end.future[:, 5, 5, 0].tolist() == [39, 39, 39, 39]
         assert end.future_mask.tolist() == [True, False, False, False]
         assert end.action_mask.tolist() == [True] * 5 + [False] * 11
-        np.testing.assert_array_equal(end.actions[5:], np.repeat(episodes[0].actions[39:40], 11, axis=0))
+        np.testing.assert_array_equal(end.actions[:5], episodes[0].actions[35:40])
+        # past the end the robot holds still: no pose delta, the last gripper command (the default)
+        last = episodes[0].actions[39]
+        assert np.abs(last[:6]).max() > 0  # the synthetic demo ends mid-motion, as the expert's do
+        np.testing.assert_array_equal(end.actions[5:, :6], 0.0)
+        np.testing.assert_array_equal(end.actions[5:, 6], last[6])
+        repeat = windows.cut_window(ds, "demo_0", 35, windows.WindowSpec(action_pad="repeat"), rng=0)
+        np.testing.assert_array_equal(repeat.actions[5:], np.repeat(episodes[0].actions[39:40], 11, axis=0))
+    with pytest.raises(ValueError, match="action_pad"):
+        windows.WindowSpec(action_pad="zero")
     anchors = windows.anchors(40, windows.WindowSpec(pad_start=False, pad_end=False))
     assert anchors[0] == 12 and anchors[-1] == 40 - 1 - 16
     assert len(windows.anchors(40, spec)) == 40

@@ -7,7 +7,11 @@ A window is anchored at control step ``t`` (the current frame):
   trace           ee_pixel over a span from traces.sample_span, rendered at the image size
 Frame indices outside the episode are clamped (the first / last frame
 repeats) and flagged in ``history_mask`` / ``future_mask``; actions past the
-end repeat the last action and are flagged in ``action_mask``.
+end are flagged in ``action_mask`` and, by default (``action_pad="hold"``),
+hold still: no pose delta, the last gripper command (``control.hold_action``),
+what the robot does once the demo is over, matching the repeated last frame.
+An episode is cut at its first success, often mid-motion, so repeating the
+last delta (``"repeat"``) teaches the policy to keep moving past the goal.
 
 Action normalization is defined here and nowhere else: :class:`ActionStats`
 (per-dimension min / max over the training split -> [-1, 1]), saved as JSON
@@ -31,8 +35,12 @@ import numpy as np
 from sva_jax.data import hdf5, traces
 from sva_jax.io import write_json
 from sva_jax.sim import camera as camera_lib
+from sva_jax.sim import control
 
 STATS_FORMAT = "sva_jax.action_stats/1"
+
+
+ACTION_PADS = ("hold", "repeat")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,7 +55,8 @@ class WindowSpec:
     image_hw: tuple[int, int] | None = None  # resize frames and traces to this; None = as stored
     trace_thickness: int | None = None  # None = traces.default_thickness at the image size
     pad_start: bool = True  # anchors whose history starts before step 0 (first frame repeats)
-    pad_end: bool = True  # anchors whose future / chunk runs past the end (last frame / action repeats)
+    pad_end: bool = True  # anchors whose future / chunk runs past the end (last frame repeats)
+    action_pad: str = "hold"  # actions past the end: "hold" (stay still, gripper kept) or "repeat" (the last one)
 
     def __post_init__(self):
         if min(self.history, self.future, self.stride, self.chunk) < 1:
@@ -56,6 +65,8 @@ class WindowSpec:
             raise ValueError(f"trace_span must be 'variable' or 'fixed', got {self.trace_span!r}")
         if self.trace_thickness is not None and self.trace_thickness < 1:
             raise ValueError(f"trace_thickness must be >= 1 pixel (or None), got {self.trace_thickness}")
+        if self.action_pad not in ACTION_PADS:
+            raise ValueError(f"action_pad must be one of {ACTION_PADS}, got {self.action_pad!r}")
 
 
 def anchors(num_steps: int, spec: WindowSpec) -> np.ndarray:
@@ -76,9 +87,20 @@ def frame_indices(t: int, num_steps: int, spec: WindowSpec) -> tuple[np.ndarray,
 
 
 def action_indices(t: int, num_steps: int, chunk: int) -> tuple[np.ndarray, np.ndarray]:
-    """(indices, valid) of the action chunk starting at ``t``; past the end the last action repeats."""
+    """(indices, valid) of the action chunk starting at ``t``; past the end the index stays at the last action."""
     idx = t + np.arange(chunk)
     return np.minimum(idx, num_steps - 1), idx <= num_steps - 1
+
+
+def chunk_actions(actions: np.ndarray, t: int, chunk: int, pad: str = "hold") -> tuple[np.ndarray, np.ndarray]:
+    """(chunk actions, valid) of raw ``actions`` (T, 7) from step ``t``. Past the episode end the robot
+    holds still (``pad="hold"``: ``control.hold_action`` of the last action) or the last action repeats
+    (``"repeat"``)."""
+    idx, valid = action_indices(t, len(actions), chunk)
+    out = np.array(actions[idx])
+    if pad == "hold" and not valid.all():
+        out[~valid] = control.hold_action(out[~valid])
+    return out, valid
 
 
 # ----------------------------------------------------------------------------- action normalization
@@ -236,8 +258,7 @@ def cut_window(
         actions = np.zeros((spec.chunk, hdf5.ACTION_DIM), np.float32)
         action_mask = np.zeros((spec.chunk,), bool)
     else:
-        idx, action_mask = action_indices(t, num_steps, spec.chunk)
-        actions = record.actions[idx]
+        actions, action_mask = chunk_actions(record.actions, t, spec.chunk, spec.action_pad)
         if action_stats is not None:
             actions = action_stats.normalize(actions)
         actions = np.asarray(actions, np.float32)

@@ -260,7 +260,7 @@ class _SceneRollout:
     limits: np.ndarray  # (B,) step limits
     paths: list[np.ndarray]  # (steps + 1, 2) executed EE pixels, start included
     frames: dict[int, np.ndarray]  # episode index -> (steps + 1, H, W, 3) uint8
-    compile_s: float
+    compile_s: dict[str, float]  # per program: render, start, replan (seconds, cache hits included)
     replans: int
 
 
@@ -350,7 +350,7 @@ def _rollout_scene(policy: EvalPolicy, scene: _SceneInputs, cfg: EvalConfig) -> 
         members=scene.members, success=np.asarray(out["success"], bool), steps=np.asarray(out["step"]),
         limits=limits, paths=[np.asarray(p, np.float32) for p in paths],
         frames={scene.members[v]: np.stack(f) for v, f in video.items()},
-        compile_s=render_compile_s + start_compile_s + replan_compile_s, replans=replans)
+        compile_s={"render": render_compile_s, "start": start_compile_s, "replan": replan_compile_s}, replans=replans)
 
 
 def _append_steps(out: dict, paths: list[list], video: dict[int, list], video_frames: list[np.ndarray],
@@ -386,10 +386,19 @@ def _episode_results(episodes: Sequence[Episode], rollouts: Sequence[_SceneRollo
 
 
 def _timing(rollouts: Sequence[_SceneRollout], results: Sequence[EpisodeResult], wall_s: float) -> dict:
-    """Compilation apart from the rollout wall time a user sees once the programs exist (host work included)."""
-    compile_s = float(sum(r.compile_s for r in rollouts))
+    """Compilation apart from the rollout wall time a user sees once the programs exist (host work included).
+
+    ``compile_s`` is the total; ``compile_programs_s`` each program's (render, start, replan) summed over
+    scenes, and ``compile_max_program_s`` the longest single program's compile (the budget is per program)."""
+    per_program: dict[str, float] = {}
+    for r in rollouts:
+        for name, s in r.compile_s.items():
+            per_program[name] = per_program.get(name, 0.0) + float(s)
+    compile_s = float(sum(per_program.values()))
     run_s = wall_s - compile_s
-    return {"compile_s": compile_s, "run_s": run_s, "replans": int(sum(r.replans for r in rollouts)),
+    return {"compile_s": compile_s, "compile_programs_s": per_program,
+            "compile_max_program_s": float(max(s for r in rollouts for s in r.compile_s.values())),
+            "run_s": run_s, "replans": int(sum(r.replans for r in rollouts)),
             "worlds": len(results), "control_steps": int(sum(r.steps for r in results)),
             "episodes_per_s": len(results) / max(run_s, 1e-9)}
 

@@ -162,10 +162,16 @@ def format_table(metrics: dict) -> str:
     return "\n".join(lines)
 
 
+def _programs(timing: dict) -> str:
+    """" (render 1.3 s, start 4.0 s, replan 55.2 s)" where the timing has each program's compile."""
+    programs = timing.get("compile_programs_s")
+    return "" if not programs else " (" + ", ".join(f"{k} {v:.1f} s" for k, v in programs.items()) + ")"
+
+
 def format_timing(timing: dict) -> str:
     """One line: rollout wall time after compilation, and throughput."""
     return (f"rollouts: {timing['worlds']} episodes, {timing['control_steps']} control steps in {timing['run_s']:.1f} s "
-            f"after {timing['compile_s']:.1f} s of compilation ({timing['episodes_per_s']:.2f} episodes/s, "
+            f"after {timing['compile_s']:.1f} s of compilation{_programs(timing)} ({timing['episodes_per_s']:.2f} episodes/s, "
             f"{timing['control_steps'] / max(timing['run_s'], 1e-9):.0f} control steps/s)")
 
 

@@ -23,6 +23,7 @@ from sva_jax.sim import scene as scene_lib
 Array = Any
 
 ACTION_SIZE = 7  # (dx, dy, dz, drx, dry, drz, gripper)
+GRIPPER = 6  # the gripper command's index; the six before it are the pose delta
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,8 +91,16 @@ def joint_targets(arm: ArmIndex, cfg: ControlConfig, data, action: Array) -> Arr
 
 def gripper_target(action: Array) -> Array:
     """Per-finger opening target: -1 -> fully open, +1 -> closed, linear in between."""
-    g = jnp.clip(action[6], -1.0, 1.0)
+    g = jnp.clip(action[GRIPPER], -1.0, 1.0)
     return 0.5 * (1.0 - g) * scene_lib.FINGER_MAX
+
+
+def hold_action(action: Any) -> np.ndarray:
+    """The action (..., 7) that holds still: no pose delta, ``action``'s gripper command kept."""
+    action = np.asarray(action)
+    held = np.zeros_like(action)
+    held[..., GRIPPER] = action[..., GRIPPER]
+    return held
 
 
 def action_to_ctrl(arm: ArmIndex, cfg: ControlConfig, data, action: Array) -> Array:

@@ -93,7 +93,7 @@ def window_spec(cfg: TrainConfig) -> windows.WindowSpec:
     d = cfg.data
     return windows.WindowSpec(history=d.history, future=d.future, stride=d.stride, chunk=d.chunk,
                               trace_span=d.trace_span, image_hw=(d.image_size, d.image_size),
-                              trace_thickness=d.trace_thickness)
+                              trace_thickness=d.trace_thickness, action_pad=d.action_pad)
 
 
 @dataclasses.dataclass(frozen=True)
