@@ -64,8 +64,8 @@ class DataConfig:
     # the paper's variable-length traces, or the ablation (also --trace-span)
     trace_span: Annotated[Literal["variable", "fixed"], tyro.conf.arg(aliases=("--trace-span",))] = "variable"
     trace_thickness: int | None = None  # trace line width in pixels (None: data.traces.default_thickness, 3 at 128)
-    # a chunk's actions past its demo's end: "hold" (stay still, gripper kept) or "repeat" (the last delta again)
-    action_pad: Literal["hold", "repeat"] = "hold"
+    # a chunk's actions past its demo's end: "repeat" (the last delta again) or "hold" (stay still, gripper kept)
+    action_pad: Literal["repeat", "hold"] = "repeat"
     num_workers: int = 4  # loader threads
     prefetch: int = 4  # batches prepared ahead
 

@@ -239,16 +239,16 @@ def test_trace_thickness_flag_reaches_the_windows_the_policy_sees():
 
 
 def test_action_pad_flag_reaches_the_windows():
-    """--data.action-pad picks what a chunk holds past its demo's end; "hold" (stay still) by default, and
-    a policy.json written before the field existed reads as the default."""
+    """--data.action-pad picks what a chunk holds past its demo's end ("repeat", the last action, by
+    default); policy.json's window carries it, and one written before the field existed reads as the default."""
     from sva_jax.data import windows
 
-    assert programs.window_spec(parse(["--preset", "tiny"])).action_pad == "hold"
-    repeat = programs.window_spec(parse(["--preset", "tiny", "--data.action-pad", "repeat"]))
-    assert repeat.action_pad == "repeat"
-    assert config_lib.from_json(config_lib.to_json(repeat), windows.WindowSpec) == repeat
-    old = {k: v for k, v in config_lib.to_json(repeat).items() if k != "action_pad"}
-    assert config_lib.from_json(old, windows.WindowSpec).action_pad == "hold"
+    assert programs.window_spec(parse(["--preset", "tiny"])).action_pad == "repeat"
+    hold = programs.window_spec(parse(["--preset", "tiny", "--data.action-pad", "hold"]))
+    assert hold.action_pad == "hold"
+    assert config_lib.from_json(config_lib.to_json(hold), windows.WindowSpec) == hold
+    old = {k: v for k, v in config_lib.to_json(hold).items() if k != "action_pad"}
+    assert config_lib.from_json(old, windows.WindowSpec).action_pad == "repeat"
 
 
 @pytest.mark.parametrize("argv", [

@@ -57,13 +57,16 @@ def test_window_shapes_frames_and_action_padding(robot):
         assert end.future_mask.tolist() == [True, False, False, False]
         assert end.action_mask.tolist() == [True] * 5 + [False] * 11
         np.testing.assert_array_equal(end.actions[:5], episodes[0].actions[35:40])
-        # past the end the robot holds still: no pose delta, the last gripper command (the default)
+        # past the end the last action repeats (the default) ...
+        np.testing.assert_array_equal(end.actions[5:], np.repeat(episodes[0].actions[39:40], 11, axis=0))
+        # ... or the robot holds still: no pose delta, the last gripper command
         last = episodes[0].actions[39]
         assert np.abs(last[:6]).max() > 0  # the synthetic demo ends mid-motion, as the expert's do
-        np.testing.assert_array_equal(end.actions[5:, :6], 0.0)
-        np.testing.assert_array_equal(end.actions[5:, 6], last[6])
-        repeat = windows.cut_window(ds, "demo_0", 35, windows.WindowSpec(action_pad="repeat"), rng=0)
-        np.testing.assert_array_equal(repeat.actions[5:], np.repeat(episodes[0].actions[39:40], 11, axis=0))
+        hold = windows.cut_window(ds, "demo_0", 35, windows.WindowSpec(action_pad="hold"), rng=0)
+        np.testing.assert_array_equal(hold.actions[:5], end.actions[:5])
+        np.testing.assert_array_equal(hold.actions[5:, :6], 0.0)
+        np.testing.assert_array_equal(hold.actions[5:, 6], last[6])
+        assert hold.action_mask.tolist() == end.action_mask.tolist()
     with pytest.raises(ValueError, match="action_pad"):
         windows.WindowSpec(action_pad="zero")
     anchors = windows.anchors(40, windows.WindowSpec(pad_start=False, pad_end=False))

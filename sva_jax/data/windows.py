@@ -7,11 +7,13 @@ A window is anchored at control step ``t`` (the current frame):
   trace           ee_pixel over a span from traces.sample_span, rendered at the image size
 Frame indices outside the episode are clamped (the first / last frame
 repeats) and flagged in ``history_mask`` / ``future_mask``; actions past the
-end are flagged in ``action_mask`` and, by default (``action_pad="hold"``),
-hold still: no pose delta, the last gripper command (``control.hold_action``),
-what the robot does once the demo is over, matching the repeated last frame.
-An episode is cut at its first success, often mid-motion, so repeating the
-last delta (``"repeat"``) teaches the policy to keep moving past the goal.
+end are flagged in ``action_mask`` and either repeat the last action
+(``action_pad="repeat"``, the default, as Diffusion Policy pads) or hold still
+(``"hold"``: no pose delta, the last gripper command, ``control.hold_action``,
+which is what the repeated last frame shows). An episode is cut at its first
+success, often mid-motion, so "repeat" teaches a chunk to keep moving past the
+goal and "hold" to stop where the demo was cut (BUILD_NOTES.md has both
+measured).
 
 Action normalization is defined here and nowhere else: :class:`ActionStats`
 (per-dimension min / max over the training split -> [-1, 1]), saved as JSON
@@ -40,7 +42,7 @@ from sva_jax.sim import control
 STATS_FORMAT = "sva_jax.action_stats/1"
 
 
-ACTION_PADS = ("hold", "repeat")
+ACTION_PADS = ("repeat", "hold")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,7 +58,7 @@ class WindowSpec:
     trace_thickness: int | None = None  # None = traces.default_thickness at the image size
     pad_start: bool = True  # anchors whose history starts before step 0 (first frame repeats)
     pad_end: bool = True  # anchors whose future / chunk runs past the end (last frame repeats)
-    action_pad: str = "hold"  # actions past the end: "hold" (stay still, gripper kept) or "repeat" (the last one)
+    action_pad: str = "repeat"  # actions past the end: "repeat" (the last one) or "hold" (stay still, gripper kept)
 
     def __post_init__(self):
         if min(self.history, self.future, self.stride, self.chunk) < 1:
@@ -92,10 +94,9 @@ def action_indices(t: int, num_steps: int, chunk: int) -> tuple[np.ndarray, np.n
     return np.minimum(idx, num_steps - 1), idx <= num_steps - 1
 
 
-def chunk_actions(actions: np.ndarray, t: int, chunk: int, pad: str = "hold") -> tuple[np.ndarray, np.ndarray]:
-    """(chunk actions, valid) of raw ``actions`` (T, 7) from step ``t``. Past the episode end the robot
-    holds still (``pad="hold"``: ``control.hold_action`` of the last action) or the last action repeats
-    (``"repeat"``)."""
+def chunk_actions(actions: np.ndarray, t: int, chunk: int, pad: str = "repeat") -> tuple[np.ndarray, np.ndarray]:
+    """(chunk actions, valid) of raw ``actions`` (T, 7) from step ``t``. Past the episode end the last
+    action repeats (``pad="repeat"``) or the robot holds still (``"hold"``: ``control.hold_action`` of it)."""
     idx, valid = action_indices(t, len(actions), chunk)
     out = np.array(actions[idx])
     if pad == "hold" and not valid.all():
