@@ -98,7 +98,7 @@ def chunk_actions(actions: np.ndarray, t: int, chunk: int, pad: str = "repeat") 
     """(chunk actions, valid) of raw ``actions`` (T, 7) from step ``t``. Past the episode end the last
     action repeats (``pad="repeat"``) or the robot holds still (``"hold"``: ``control.hold_action`` of it)."""
     idx, valid = action_indices(t, len(actions), chunk)
-    out = np.array(actions[idx])
+    out = np.asarray(actions)[idx]  # fancy indexing returns a new array: safe to fill in place
     if pad == "hold" and not valid.all():
         out[~valid] = control.hold_action(out[~valid])
     return out, valid
