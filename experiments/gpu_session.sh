@@ -15,7 +15,7 @@
 # JAX's persistent compilation cache (sva_jax/runtime.py) makes reruns skip compilation.
 # VIDEOS=N saves N rollout videos per task and evaluation (0 by default). RENDER_DEVICE (auto by default,
 # below) chooses where every frame is rendered (sva_jax.sim.render.RenderDevice): cpu skips the GPU compile.
-# PRESET / DEMOS / VALID / IMAGE_SIZE / MAX_EPISODE_STEPS select another preset's data (the CPU test uses tiny).
+# PRESET / DEMOS / VALID / IMAGE_SIZE / MAX_EPISODE_STEPS / AFTER_SUCCESS select another preset's data (the CPU test uses tiny).
 # Training gets --data.image-size $IMAGE_SIZE (frames are not resized behind the model's back); another size
 # needs the model's sizes in TRAIN_FLAGS too (64: --vae.image-size 64 --vae.ch-mult 1 1 2 4 --dp.crop-size 58).
 set -uo pipefail
@@ -25,7 +25,8 @@ VALID=${VALID:-5}
 IMAGE_SIZE=${IMAGE_SIZE:-128}
 MAX_EPISODE_STEPS=${MAX_EPISODE_STEPS:-}
 ROOT=${ROOT:-runs/$PRESET-session}
-DATA=${DATA:-data/tiny-${IMAGE_SIZE}px-${DEMOS}demos}
+AFTER_SUCCESS=${AFTER_SUCCESS:-0}  # steps the demos go on after their first success (generate --after-success)
+DATA=${DATA:-data/tiny-${IMAGE_SIZE}px-${DEMOS}demos$( ((AFTER_SUCCESS)) && echo "-after$AFTER_SUCCESS")}
 MODELS=${MODELS:-"sva dp_tr"}
 TIME_LIMIT_S=${TIME_LIMIT_S:-0}
 MEM_FRACTION=${MEM_FRACTION:-0.45}
@@ -42,7 +43,7 @@ CPU_RENDER_FPS=${CPU_RENDER_FPS:-150}
 mkdir -p "$ROOT/logs" "$ROOT/results"
 export PYTHONUNBUFFERED=1
 stamp() { date +%H:%M:%S; }
-echo "$(stamp) start: PRESET=$PRESET DEMOS=$DEMOS IMAGE_SIZE=$IMAGE_SIZE MODELS=\"$MODELS\" RENDER_DEVICE=$RENDER_DEVICE" \
+echo "$(stamp) start: PRESET=$PRESET DEMOS=$DEMOS IMAGE_SIZE=$IMAGE_SIZE AFTER_SUCCESS=$AFTER_SUCCESS MODELS=\"$MODELS\" RENDER_DEVICE=$RENDER_DEVICE" \
   "TRAIN_FLAGS=\"$TRAIN_FLAGS\" EVAL_FLAGS=\"$EVAL_FLAGS\""  # the end-to-end time runs from this line
 
 # Every declared dependency first: a machine without one stops here, not after its data generation.
@@ -73,7 +74,7 @@ fi
 if [[ ! -f "$DATA/generate_report.json" ]]; then
   echo "$(stamp) data: generating into $DATA"
   XLA_PYTHON_CLIENT_MEM_FRACTION=${GEN_MEM_FRACTION:-0.6} python -m sva_jax.data.generate --suite tiny --demos "$DEMOS" --valid "$VALID" --image-size "$IMAGE_SIZE" \
-    --out "$DATA" --render-device "$RENDER_DEVICE" ${MAX_EPISODE_STEPS:+--max-steps "$MAX_EPISODE_STEPS"} \
+    --out "$DATA" --render-device "$RENDER_DEVICE" ${MAX_EPISODE_STEPS:+--max-steps "$MAX_EPISODE_STEPS"} --after-success "$AFTER_SUCCESS" \
     >"$ROOT/logs/generate.log" 2>&1 || { echo "$(stamp) data: FAILED (see $ROOT/logs/generate.log)"; exit 1; }
   echo "$(stamp) data: done"
 fi
@@ -84,7 +85,8 @@ train_one() {
   [[ -f "$run/config.json" ]] && resume=(--resume)
   [[ -f "$run/finetune/done.json" ]] && return 0
   XLA_PYTHON_CLIENT_MEM_FRACTION=$MEM_FRACTION python -m sva_jax.train --preset "$PRESET" --model "$model" \
-    --run-dir "$run" --data.data-dir "$DATA" --data.image-size "$IMAGE_SIZE" --time-limit-s "$TIME_LIMIT_S" "${resume[@]}" $TRAIN_FLAGS \
+    --run-dir "$run" --data.data-dir "$DATA" --data.image-size "$IMAGE_SIZE" --data.after-success "$AFTER_SUCCESS" \
+    --time-limit-s "$TIME_LIMIT_S" "${resume[@]}" $TRAIN_FLAGS \
     >>"$ROOT/logs/train-$model.log" 2>&1
 }
 

@@ -46,11 +46,14 @@ class DataConfig:
     """Where windows come from; the dataset is generated with the scripted expert when missing."""
 
     suite: str = "tiny"
-    data_dir: str | None = None  # None: data/{suite}-{image_size}px-{demos}demos
+    data_dir: str | None = None  # None: data/{suite}-{image_size}px-{demos}demos[-after{after_success}]
     demos: int = 50  # successful demos per task when generating (LIBERO: 50)
     valid: int = 5  # of which held out (mask/valid) for evaluation
     image_size: int = 128  # frames and trace images, square
     max_episode_steps: int | None = None  # cap on generated episode length (None: each task's limit)
+    # control steps the generated demos go on after their first success (data.generate's after_success: the
+    # expert finishes its motion and holds); a folder generated with another value is refused
+    after_success: int = 0
     actionless_tasks: tuple[str, ...] = ()  # tasks (or whole suites, e.g. libero90) used as video only (LIBERO-90's role)
     exclude_tasks: tuple[str, ...] = ()  # tasks (or suites) not trained on at all (unseen-task experiments)
     extra_video: tuple[str, ...] = ()  # more HDF5 files used as actionless video (e.g. another embodiment)
@@ -70,7 +73,8 @@ class DataConfig:
     prefetch: int = 4  # batches prepared ahead
 
     def resolved_dir(self) -> str:
-        return self.data_dir or f"data/{self.suite}-{self.image_size}px-{self.demos}demos"
+        after = f"-after{self.after_success}" if self.after_success else ""
+        return self.data_dir or f"data/{self.suite}-{self.image_size}px-{self.demos}demos{after}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,6 +175,8 @@ class TrainConfig:
 
     def check(self) -> None:
         """Cross-field consistency that the sub-configs cannot see on their own."""
+        if self.data.after_success < 0:
+            raise ValueError(f"--data.after-success must be >= 0, got {self.data.after_success}")
         self.family.check(self)
         self.model_config()  # runs the model config's own validation
 

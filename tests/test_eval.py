@@ -411,3 +411,22 @@ def test_open_loop_metrics_use_normalized_actions_and_true_futures(bundle_run):
     assert per_window["digest"] == ol["window_selection"]["digest"] and len(per_window["windows"]) == ol["windows"]
     lo, hi = ol["action_mse_ci"]
     assert lo < ol["action_mse"] < hi
+
+
+def test_a_held_out_trace_ends_at_the_demos_first_success(tmp_path):
+    from sva_jax.data import generate
+
+    task = TASKS[0]
+    demos = [hdf5.synthetic_episode(20, HW, seed=s) for s in range(2)]
+    dones = np.zeros(20, np.uint8)
+    dones[13:] = 1  # succeeded after step 13, then went on (generate --after-success 6)
+    demos[1] = dataclasses.replace(demos[1], dones=dones, rewards=dones.astype(np.float32))
+    path = generate.task_path(str(tmp_path), task.name)
+    hdf5.write_episodes(path, demos, hdf5.DatasetAttrs(task.language, task.name), {"train": [0], "valid": [1]})
+    with hdf5.read_dataset(path) as ds:
+        assert ds.demos["demo_1"].until_done() == 14 and ds.demos["demo_0"].until_done() == 20
+        track = {n: ds.demos[n].ee_pixel for n in ("demo_0", "demo_1")}
+    for split, name, length in (("valid", "demo_1", 14), ("train", "demo_0", 20)):
+        (ep,) = episodes_lib.held_out_episodes(str(tmp_path), [task], HW, per_task=1, repeats=1, split=split)
+        assert ep.trace_id.endswith(name) and len(ep.trace) == length
+        np.testing.assert_allclose(ep.trace, track[name][:length], atol=1e-5)

@@ -1,5 +1,6 @@
 """Expert demonstrations -> LIBERO-schema files, read back by the reader; data it did not write is kept."""
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -112,6 +113,29 @@ def test_trainer_refuses_an_unreadable_file_before_making_its_run_folder(tmp_pat
     with open(path, "rb") as f:
         assert f.read() == before
     assert not run_dir.exists()
+
+
+def test_trainer_refuses_demos_generated_with_another_after_success(tmp_path, capsys):
+    from sva_jax import config as config_lib
+    from sva_jax.train.__main__ import main as train_main
+
+    data = tmp_path / "data"
+    data.mkdir()
+    for name in TASKS:  # the generator's files, demos cut at their success (after_success 0)
+        hdf5.write_episodes(generate.task_path(str(data), name), [hdf5.synthetic_episode(12, (16, 16))],
+                            hdf5.DatasetAttrs(name, name, env_metadata={"suite": "tiny", "after_success": 0}))
+    run_dir = tmp_path / "run"
+    argv = ["--preset", "tiny", "--data.data-dir", str(data), "--run-dir", str(run_dir)]
+    assert exit_code(train_main, [*argv, "--data.after-success", "16"]) == 2
+    err = capsys.readouterr().err
+    assert f"error: {generate.task_path(str(data), TASKS[0])}: env_args after_success is 0, but --data.after-success is 16" in err
+    assert not run_dir.exists()
+    assert exit_code(train_main, [*argv, "--data.after-success", "-1"]) == 2
+    assert "--data.after-success must be >= 0" in capsys.readouterr().err
+    # Generated into its own default folder, beside the folder of demos cut at the success.
+    d = config_lib.DataConfig(image_size=16, demos=3)
+    assert d.resolved_dir() == "data/tiny-16px-3demos"
+    assert dataclasses.replace(d, after_success=16).resolved_dir() == "data/tiny-16px-3demos-after16"
 
 
 @pytest.mark.slow

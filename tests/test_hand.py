@@ -25,6 +25,7 @@ from sva_jax.suite import categories, get_suite
 TASK = "open_the_drawer_of_the_cabinet"
 OPEN = categories.FIXTURES["wooden_cabinet"].joint.on_threshold
 PANDA_BODIES = ("robot_base", *(f"link{i}" for i in range(1, 8)))
+AFTER = 6  # the hand's demos go on this many steps after their success (generate --after-success)
 
 
 @pytest.fixture(scope="module")
@@ -131,10 +132,12 @@ def test_hand_frame_looks_unlike_the_panda():
 
 @pytest.fixture(scope="module")
 def hand_files(tmp_path_factory):
-    """``python -m sva_jax.data.generate --embodiment hand`` at tiny size: one task, two demos, 32x32."""
+    """``python -m sva_jax.data.generate --embodiment hand`` at tiny size: one task, two demos, 32x32, going on
+    ``AFTER`` steps past the success."""
     out = str(tmp_path_factory.mktemp("hand"))
     argv = ["--suite", "tiny", "--tasks", TASK, "--demos", "2", "--valid", "1", "--image-size", "32",
-            "--max-steps", "40", "--batch", "2", "--max-attempts", "1", "--embodiment", "hand", "--out", out]
+            "--max-steps", "40", "--batch", "2", "--max-attempts", "1", "--embodiment", "hand", "--out", out,
+            "--after-success", str(AFTER)]
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         generate.main(argv)
     return out
@@ -188,13 +191,18 @@ def test_hand_expert_solves_the_task(hand_files, hand_scene):
     assert report["embodiment"] == "hand" and report["tasks"][TASK]["kept"] == 2 and report["tasks"][TASK]["failed"] == 0
     drawer = hand_scene.entities["wooden_cabinet_1"].qpos_adr
     with hdf5.read_dataset(generate.task_path(hand_files, TASK, "hand")) as ds:
+        assert ds.info.env_metadata["after_success"] == AFTER
         for demo in ds.demos.values():
-            # The goal first holds after the last step (episodes are cut there) ...
-            assert demo.rewards[-1] == 1.0 and demo.dones[-1] and not demo.rewards[:-1].any()
-            assert demo.num_samples < 40
-            # ... because the hand pulled the drawer open.
-            # (the last stored state is the one before the last step, when the goal did not hold yet)
-            assert demo.states[0, drawer] < 0.01 and 0.08 < demo.states[-1, drawer] < OPEN
+            # The goal first holds after step n - 1, and the demo goes on AFTER steps, every one of them done ...
+            n = demo.until_done()
+            assert demo.num_samples == n + AFTER and n < 40
+            assert demo.rewards[n - 1] == 1.0 and not demo.rewards[: n - 1].any()
+            assert demo.dones[n - 1 :].all() and not demo.dones[: n - 1].any()
+            # ... because the hand pulled the drawer open (state n - 1 is the one before that step, when the goal
+            # did not hold yet); then it kept acting, and the drawer stayed open.
+            assert demo.states[0, drawer] < 0.01 and 0.08 < demo.states[n - 1, drawer] < OPEN
+            assert (demo.states[n:, drawer] >= OPEN).all()
+            assert np.abs(np.diff(demo.states[n - 1 :], axis=0)).max(axis=1).min() > 0  # every extra step moved
 
 
 def test_bad_embodiment_is_one_error_line(tmp_path, capsys):

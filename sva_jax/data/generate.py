@@ -5,8 +5,10 @@
 
 Every task of a scene runs in one vectorized MJX batch (worlds = tasks x
 demos, in chunks of ``--batch`` worlds); an episode is cut at the step where
-its goal first holds, and failed episodes are dropped and counted, never
-written. The rollout records poses, not images: the kept episodes' frames are
+its goal first holds, or ``--after-success N`` steps later (the expert goes
+on with its plan, e.g. lets go and backs away, then holds still; ``dones``
+marks every step from the success on), and failed episodes are dropped and
+counted, never written. The rollout records poses, not images: the kept episodes' frames are
 rendered afterwards by the env's frame renderer (``sim.render.FrameRenderer``),
 the one compiled render program the evaluator uses too. Files are written
 atomically; rerunning skips tasks whose file is complete, so an interrupted
@@ -66,6 +68,11 @@ class GenerateConfig:
     image_compression: str | None = "lzf"
     tasks: tuple[str, ...] = ()  # only these tasks of the suite (default: all)
     max_steps: int | None = None  # cap on episode length (default: each task's own limit)
+    # control steps the expert keeps acting after its first success, recorded in the demo: it goes on with its
+    # plan (lets go, backs away) and holds still once the plan is done, so a chunk that starts near the success
+    # has the expert's real next actions (a demo cut at the success ends mid-motion and its last chunks are
+    # padded). --max-steps does not count them; dones marks them (rewards: where the goal still holds).
+    after_success: int = 0
     # who demonstrates: the Panda (actions kept), or the floating hand (video and EE track only, no actions)
     embodiment: Literal["panda", "hand"] = "panda"
     # where the frames are rendered (sim/render.py, RenderDevice): the default backend, or the host CPU,
@@ -84,6 +91,8 @@ class GenerateConfig:
             raise ValueError(f"--batch must be >= 1 and --max-attempts >= 0, got {self.batch} and {self.max_attempts}")
         if self.max_steps is not None and self.max_steps < 2:
             raise ValueError(f"--max-steps must be >= 2 (a trace needs two steps), got {self.max_steps}")
+        if self.after_success < 0:
+            raise ValueError(f"--after-success must be >= 0, got {self.after_success}")
         if self.embodiment not in scene_lib.EMBODIMENTS:
             raise ValueError(f"--embodiment must be one of {scene_lib.EMBODIMENTS}, got {self.embodiment!r}")
 
@@ -187,7 +196,8 @@ def _render_episodes(frames: FrameRenderer, traj: dict, worlds: Sequence[int]) -
 
 
 def _episode_from(traj: dict, k: int, images: np.ndarray, robot: bool = True) -> hdf5.DemoArrays:
-    """World ``k`` of a recorded batch, cut at its first success, with its rendered ``images``. Without
+    """World ``k`` of a recorded batch up to where it froze (its first success, and ``after_success`` steps
+    more), with its rendered ``images``. Without
     ``robot`` (another embodiment's video) the actions and the joint and gripper states are left out."""
     length = len(images)
     obs = {key: np.asarray(v[:length, k]) for key, v in traj["obs"].items()}
@@ -248,7 +258,8 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
         @jax.jit
         def run(keys, tb, plans):
             state = jax.vmap(env.reset)(keys, tb)
-            final, _, traj = rollout.scan_expert(env, state, plans, max_steps, record=True)
+            final, _, traj = rollout.scan_expert(env, state, plans, max_steps + cfg.after_success, record=True,
+                                                 after_success=cfg.after_success)
             return final, traj
 
         kept: dict[str, list[hdf5.DemoArrays]] = {t.name: [] for t in todo}
@@ -296,7 +307,8 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
                 actionless=cfg.actionless or not robot,
                 env_metadata={"suite": cfg.suite, "scene": scene_name, "embodiment": cfg.embodiment,
                               "image_size": cfg.image_size, "control_hz": 20, "substeps": env.config.physics.substeps,
-                              "timestep": env.config.physics.timestep, "max_steps": t.max_steps},
+                              "timestep": env.config.physics.timestep, "max_steps": t.max_steps,
+                              "after_success": cfg.after_success},
             )
             masks = {"train": list(range(n - cfg.valid)), "valid": list(range(n - cfg.valid, n))}
             path = task_path(cfg.out, t.name, cfg.embodiment)

@@ -299,6 +299,13 @@ class Demo:
     dones: np.ndarray | None
     images: np.ndarray | None  # (T, H, W, 3) uint8 when read with load_images=True, else None
 
+    def until_done(self) -> int:
+        """Steps up to and including the first one after which the episode is done (the task first succeeds;
+        a generated demo may go on past it: ``data.generate``'s ``after_success``); all without ``dones``."""
+        if self.dones is None or not self.dones.any():
+            return self.num_samples
+        return int(np.argmax(self.dones)) + 1
+
 
 @dataclasses.dataclass(frozen=True)
 class DatasetInfo:

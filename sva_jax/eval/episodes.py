@@ -193,7 +193,8 @@ def held_out_episodes(
     repeats: int = 3,
     split: str = "valid",
 ) -> list[Episode]:
-    """Each held-out demo of each task gives its first state and its whole EE pixel track, ``repeats`` times.
+    """Each held-out demo of each task gives its first state and its EE pixel track up to its first success
+    (``Demo.until_done``), ``repeats`` times.
 
     Demos come from ``{data_dir}/{task}_demo.hdf5`` (``data.generate``'s
     layout), split ``mask/valid``; the track is rescaled from the file's image
@@ -216,8 +217,9 @@ def held_out_episodes(
                     where = f"{path}: data/{name}"
                     if demo.states is None:
                         raise EvalInputError(f"{where}/states is missing (needed to restore the initial state)")
-                    pts = traces.validate(demo.ee_pixel, *ds.info.image_hw, source=f"{where}/obs/ee_pixel",
-                                          warn=False)
+                    # The track up to the success: what the demo does after it is not part of the task.
+                    pts = traces.validate(demo.ee_pixel[: demo.until_done()], *ds.info.image_hw,
+                                          source=f"{where}/obs/ee_pixel", warn=False)
                     pts = np.asarray(camera_lib.rescale_pixels(pts, ds.info.image_hw, tuple(target_hw)), np.float32)
                     for r in range(repeats):
                         out.append(Episode(task=task.name, trace=pts, image_hw=tuple(target_hw),

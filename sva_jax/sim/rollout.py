@@ -10,6 +10,7 @@ both run it.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -35,27 +36,35 @@ def expert_act(env, carry: ExpertCarry, state) -> tuple[ExpertCarry, Array]:
     return (plans, es), action
 
 
-def scan_expert(env, state, plans, num_steps: int, record: bool = True):
+def scan_expert(env, state, plans, num_steps: int, record: bool = True, after_success: int = 0):
     """Run the expert for ``num_steps`` control steps from a batched ``state``.
 
     Returns the final (state, expert state) and, with ``record``, the per-step
     trajectory: the observation the action was chosen from and the poses to
     render its frame from (``render.Poses``: images are rendered afterwards,
     by the env's frame renderer), the action, the reward and done flag after
-    it, and the flat simulator state before it.
+    it, the flat simulator state before it, and ``active``: whether the world
+    moved at that step.
+
+    ``after_success``: a world whose episode ended in success keeps acting for
+    that many more steps (the expert goes on with its plan, then holds still
+    once the plan is done) before it freezes; a world that ran out of steps freezes at once. The
+    scan's length must leave room for them (``num_steps`` counts all steps).
     """
 
     def body(loop, _):
-        carry, st = loop
+        carry, st, extra = loop
         carry, action = expert_act(env, carry, st)
-        st2 = jax.vmap(env.step)(st, action)
+        on = st.done & st.success & (extra < after_success)  # acting past its success
+        st2 = jax.vmap(env.step)(dataclasses.replace(st, done=st.done & ~on), action)
         out = None
         if record:
             out = dict(obs=st.obs, poses=Poses.from_data(st.data), actions=action, rewards=st2.reward, dones=st2.done,
-                       states=jax.vmap(env.full_state)(st.data), active=~st.done)
-        return (carry, st2), out
+                       states=jax.vmap(env.full_state)(st.data), active=~st.done | on)
+        return (carry, st2, extra + on), out
 
-    ((_, es), final), traj = jax.lax.scan(body, (expert_start(plans), state), None, length=num_steps)
+    extra = jnp.zeros(state.done.shape, jnp.int32)
+    ((_, es), final, _), traj = jax.lax.scan(body, (expert_start(plans), state, extra), None, length=num_steps)
     return final, es, traj
 
 

@@ -109,7 +109,7 @@ def ensure_dataset(cfg: TrainConfig) -> None:
         if jax.process_index() == 0:
             generate_lib.generate(generate_lib.GenerateConfig(
                 suite=d.suite, demos=d.demos, valid=d.valid, out=d.resolved_dir(), image_size=d.image_size,
-                seed=cfg.seed, max_steps=d.max_episode_steps,
+                seed=cfg.seed, max_steps=d.max_episode_steps, after_success=d.after_success,
             ), todo=todo)
     trained = tuple(programs.trained_tasks(cfg))
     for embodiment in d.embodiment_video:
@@ -119,17 +119,26 @@ def ensure_dataset(cfg: TrainConfig) -> None:
             if jax.process_index() == 0:
                 generate_lib.generate(generate_lib.GenerateConfig(
                     suite=d.suite, demos=d.demos, valid=d.valid, out=d.resolved_dir(), image_size=d.image_size,
-                    seed=cfg.seed, max_steps=d.max_episode_steps, tasks=trained, embodiment=embodiment,
+                    seed=cfg.seed, max_steps=d.max_episode_steps, after_success=d.after_success, tasks=trained,
+                    embodiment=embodiment,
                 ), todo=todo)
     sharding.sync_hosts("dataset ready")
 
 
-def open_datasets(files: programs.DataFiles) -> list:
-    """Every data file of the run, opened and checked (hdf5.DatasetError names a file that cannot be used)."""
+def open_datasets(files: programs.DataFiles, after_success: int = 0) -> list:
+    """Every data file of the run, opened and checked (hdf5.DatasetError names a file that cannot be used).
+    A file our generator wrote with another ``after_success`` than the run's ``data.after_success`` is refused:
+    its demos end differently from what the run asks for."""
     datasets: list = []
     try:
         for p in files.all:
             datasets.append(hdf5.read_dataset(p, actionless=(p in files.video) or None))
+            meta = datasets[-1].info.env_metadata
+            if "suite" in meta and meta.get("after_success", 0) != after_success:
+                raise hdf5.DatasetError(
+                    f"{p}: env_args after_success is {meta.get('after_success', 0)}, but --data.after-success is "
+                    f"{after_success} (generate the demos again into another --data.data-dir, or pass "
+                    f"--data.after-success {meta.get('after_success', 0)})")
     except BaseException:
         for d in datasets:
             d.close()
@@ -521,7 +530,7 @@ def train(cfg: TrainConfig, progress: bool = True, devices: list | None = None) 
     # Every input is checked before the run folder is made, so a refused start leaves nothing behind.
     ensure_dataset(cfg)
     files = programs.data_files(cfg)
-    datasets = open_datasets(files)
+    datasets = open_datasets(files, cfg.data.after_success)
     try:
         run_dir = ckpt_lib.prepare_run_dir(cfg)
         stats, languages = dataset_facts(cfg, files, datasets, run_dir)
