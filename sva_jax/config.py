@@ -52,7 +52,7 @@ class DataConfig:
     image_size: int = 128  # frames and trace images, square
     max_episode_steps: int | None = None  # cap on generated episode length (None: each task's limit)
     # control steps the generated demos go on after their first success (data.generate's after_success: the
-    # expert finishes its motion and holds); a folder generated with another value is refused
+    # expert goes on with its plan, then holds still); a folder generated with another value is refused
     after_success: int = 0
     actionless_tasks: tuple[str, ...] = ()  # tasks (or whole suites, e.g. libero90) used as video only (LIBERO-90's role)
     exclude_tasks: tuple[str, ...] = ()  # tasks (or suites) not trained on at all (unseen-task experiments)

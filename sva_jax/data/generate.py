@@ -8,11 +8,11 @@ demos, in chunks of ``--batch`` worlds); an episode is cut at the step where
 its goal first holds, or ``--after-success N`` steps later (the expert goes
 on with its plan, e.g. lets go and backs away, then holds still; ``dones``
 marks every step from the success on), and failed episodes are dropped and
-counted, never written. The rollout records poses, not images: the kept episodes' frames are
-rendered afterwards by the env's frame renderer (``sim.render.FrameRenderer``),
-the one compiled render program the evaluator uses too. Files are written
-atomically; rerunning skips tasks whose file is complete, so an interrupted
-run resumes where it stopped.
+counted, never written. The rollout records poses, not images: the kept
+episodes' frames are rendered afterwards by the env's frame renderer
+(``sim.render.FrameRenderer``), the one compiled render program the evaluator
+uses too. Files are written atomically; rerunning skips tasks whose file is
+complete, so an interrupted run resumes where it stopped.
 
 Data the generator did not write is never replaced. A folder the generator
 creates (absent or empty when it starts) gets a manifest, ``sva_generate.json``,

@@ -48,8 +48,8 @@ def scan_expert(env, state, plans, num_steps: int, record: bool = True, after_su
 
     ``after_success``: a world whose episode ended in success keeps acting for
     that many more steps (the expert goes on with its plan, then holds still
-    once the plan is done) before it freezes; a world that ran out of steps freezes at once. The
-    scan's length must leave room for them (``num_steps`` counts all steps).
+    once the plan is done) before it freezes; a world that ran out of steps
+    freezes at once. ``num_steps`` counts all steps, so it must leave room.
     """
 
     def body(loop, _):
