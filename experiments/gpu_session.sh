@@ -26,7 +26,7 @@ IMAGE_SIZE=${IMAGE_SIZE:-128}
 MAX_EPISODE_STEPS=${MAX_EPISODE_STEPS:-}
 ROOT=${ROOT:-runs/$PRESET-session}
 AFTER_SUCCESS=${AFTER_SUCCESS:-0}  # steps the demos go on after their first success (generate --after-success)
-DATA=${DATA:-data/tiny-${IMAGE_SIZE}px-${DEMOS}demos$( ((AFTER_SUCCESS)) && echo "-after$AFTER_SUCCESS")}
+DATA=${DATA:-}  # default (after the dependency check): the trainer's own folder name, DataConfig.resolved_dir
 MODELS=${MODELS:-"sva dp_tr"}
 TIME_LIMIT_S=${TIME_LIMIT_S:-0}
 MEM_FRACTION=${MEM_FRACTION:-0.45}
@@ -51,6 +51,9 @@ deps=$(python -m experiments.check_deps --optional imageio-ffmpeg) || { echo "$(
 if [[ "$deps" == *"missing: imageio-ffmpeg"* && "$VIDEOS" != 0 ]]; then
   echo "$(stamp) dependencies: no imageio-ffmpeg, so no videos (VIDEOS=0)"; VIDEOS=0
 fi
+[[ -n "$DATA" ]] || DATA=$(python -c "import sys; from sva_jax.config import DataConfig
+print(DataConfig(image_size=int(sys.argv[1]), demos=int(sys.argv[2]), after_success=int(sys.argv[3])).resolved_dir())" \
+  "$IMAGE_SIZE" "$DEMOS" "$AFTER_SUCCESS") || { echo "$(stamp) data folder: FAILED"; exit 1; }
 
 bench_models() {  # train-step benchmark with and without the latent cache, while the demos are generated
   for c in latent-cache no-latent-cache; do

@@ -100,6 +100,9 @@ def ensure_dataset(cfg: TrainConfig) -> None:
     Then the same for the ``data.embodiment_video`` files (another embodiment's video of the trained tasks)."""
     d = cfg.data
     programs.data_files(cfg)  # refuses bad data fields before anything is generated
+    generating = generate_lib.GenerateConfig(suite=d.suite, demos=d.demos, valid=d.valid, out=d.resolved_dir(),
+                                             image_size=d.image_size, seed=cfg.seed, max_steps=d.max_episode_steps,
+                                             after_success=d.after_success)
     todo = generate_lib.pending(d.resolved_dir(), [t.name for t in get_suite(d.suite)])
     if todo:
         missing = [p for p in d.extra_video if not os.path.exists(p)]
@@ -107,21 +110,14 @@ def ensure_dataset(cfg: TrainConfig) -> None:
             raise FileNotFoundError(f"data.extra_video: {missing} do not exist")
         print(f"generating the {d.suite!r} dataset in {d.resolved_dir()} ({d.demos} demos per task)", file=sys.stderr)
         if jax.process_index() == 0:
-            generate_lib.generate(generate_lib.GenerateConfig(
-                suite=d.suite, demos=d.demos, valid=d.valid, out=d.resolved_dir(), image_size=d.image_size,
-                seed=cfg.seed, max_steps=d.max_episode_steps, after_success=d.after_success,
-            ), todo=todo)
+            generate_lib.generate(generating, todo=todo)
     trained = tuple(programs.trained_tasks(cfg))
     for embodiment in d.embodiment_video:
         todo = generate_lib.pending(d.resolved_dir(), trained, embodiment)
         if todo:
             print(f"generating {embodiment!r} video of {len(trained)} tasks in {d.resolved_dir()}", file=sys.stderr)
             if jax.process_index() == 0:
-                generate_lib.generate(generate_lib.GenerateConfig(
-                    suite=d.suite, demos=d.demos, valid=d.valid, out=d.resolved_dir(), image_size=d.image_size,
-                    seed=cfg.seed, max_steps=d.max_episode_steps, after_success=d.after_success, tasks=trained,
-                    embodiment=embodiment,
-                ), todo=todo)
+                generate_lib.generate(dataclasses.replace(generating, tasks=trained, embodiment=embodiment), todo=todo)
     sharding.sync_hosts("dataset ready")
 
 
@@ -134,11 +130,11 @@ def open_datasets(files: programs.DataFiles, after_success: int = 0) -> list:
         for p in files.all:
             datasets.append(hdf5.read_dataset(p, actionless=(p in files.video) or None))
             meta = datasets[-1].info.env_metadata
-            if "suite" in meta and meta.get("after_success", 0) != after_success:
+            written = meta.get("after_success", 0)  # files from before the field: demos cut at the success
+            if "suite" in meta and written != after_success:
                 raise hdf5.DatasetError(
-                    f"{p}: env_args after_success is {meta.get('after_success', 0)}, but --data.after-success is "
-                    f"{after_success} (generate the demos again into another --data.data-dir, or pass "
-                    f"--data.after-success {meta.get('after_success', 0)})")
+                    f"{p}: env_args after_success is {written}, but --data.after-success is {after_success} "
+                    f"(generate the demos again into another --data.data-dir, or pass --data.after-success {written})")
     except BaseException:
         for d in datasets:
             d.close()
