@@ -251,11 +251,66 @@ def test_action_pad_flag_reaches_the_windows():
     assert config_lib.from_json(old, windows.WindowSpec).action_pad == "repeat"
 
 
+def test_vae_stage_trains_on_trace_images_when_asked(data_dir, tmp_path):
+    """--vae.trace-fraction puts that share of each vae-stage batch's images as the windows' trace images
+    (loading enough windows for both); 0 keeps frames only."""
+    cfg = parse(["--preset", "tiny", "--run-dir", str(tmp_path / "r"), "--data.data-dir", data_dir,
+                 "--vae-stage.batch-size", "8", "--vae.trace-fraction", "0.25"])
+    files = programs.data_files(cfg)
+    mixed, plain = (programs.build(c, "vae", files, ()) for c in
+                    (cfg, dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, trace_fraction=0.0))))
+    assert cfg.data.history + cfg.data.future == 4  # frames a window: 6 frames + 2 traces take 2 windows
+    assert (mixed.windows_per_batch, plain.windows_per_batch) == (2, 2)
+    n, hw = mixed.windows_per_batch, (16, 16, 3)
+    batch = {"history": np.full((n, cfg.data.history) + hw, 0.1, np.float32),
+             "future": np.full((n, cfg.data.future) + hw, 0.2, np.float32),
+             "trace": np.stack([np.full(hw, -0.5 - 0.1 * i, np.float32) for i in range(n)])}
+    images = mixed.model_inputs(batch)["frames"]
+    assert images.shape == (8,) + hw
+    np.testing.assert_array_equal(images[6:], batch["trace"])  # 2 of 8: the two windows' traces, last
+    assert set(np.unique(images[:6])) == {np.float32(0.1), np.float32(0.2)}
+    assert plain.model_inputs(batch)["frames"].shape == (8,) + hw and (plain.model_inputs(batch)["frames"] > 0).all()
+    high = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, trace_fraction=0.75))
+    assert programs.build(high, "vae", files, ()).windows_per_batch == 6  # 6 traces need 6 windows
+
+
+
+def test_vae_stage_reports_trace_reconstruction(full_run):
+    """The vae stage scores its reconstruction of held-out trace images next to frames: SVA encodes them."""
+    _, results = full_run
+    metrics = results["vae"]["metrics"]
+    assert metrics["valid_traces"] == 16 and np.isfinite(metrics["valid_trace_psnr"])
+    assert metrics["valid_trace_psnr"] != metrics["valid_psnr"]
+    assert 0.0 < metrics["valid_trace_line_error"] <= 1.0
+
+
+def test_vae_traces_experiment_scores_lines_and_ends(full_run, tmp_path, capsys):
+    """experiments.vae_traces: a perfect reconstruction scores IoU 1 and its end 0 px off, a black one IoU 0
+    and no end; on a trained run it reports the vae stage's own numbers; a run without one exits 2."""
+    from experiments import vae_traces
+    from sva_jax.data import traces
+
+    line = traces.render(np.array([[2.0, 2.0], [13.0, 12.0]]), 16, 16)[None]
+    assert vae_traces.line_scores(line, line) == {"line_iou": 1.0, "end_px_median": 0.0, "ends_found": 1}
+    black = vae_traces.line_scores(line, np.zeros_like(line))
+    assert black["line_iou"] == 0.0 and black["ends_found"] == 0 and black["end_px_median"] is None
+    cfg, _ = full_run
+    out = tmp_path / "vae_traces.json"
+    vae_traces.main([cfg.run_dir, "--windows", "4", "--out", str(out), "--png-dir", str(tmp_path)])
+    (row,) = json.loads(out.read_text())
+    assert row["vae_steps"] == cfg.vae_stage.steps and row["valid_traces"] == 4 and 0.0 <= row["line_iou"] <= 1.0
+    assert (tmp_path / f"{os.path.basename(cfg.run_dir)}_vae_traces.png").exists()
+    capsys.readouterr()
+    assert exit_code(vae_traces.main, [str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "nothing" in err[0], err
+
+
 @pytest.mark.parametrize("argv", [
     ["--sva.n-history", "3"], ["--sva.trace-mode", "none"], ["--sva.compute-dtype", "bfloat16"],
     ["--dp.cond-mode", "trace"], ["--dp.horizon", "8"],  # filled in from data / model / bf16: not flags
     ["--model", "uva", "--trace-mode", "channel"], ["--model", "dp", "--trace-mode", "sequence"],
-    ["--model", "gpt"], ["--preset", "huge"],
+    ["--model", "gpt"], ["--preset", "huge"], ["--vae.trace-fraction", "1"],
 ])
 def test_cli_refuses_derived_and_conflicting_flags(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:

@@ -41,6 +41,11 @@ class VAEConfig:
     dropout: float = 0.0
     recon_loss: str = "l1"  # "l1" or "l2" pixel reconstruction
     kl_weight: float = 1e-6  # relative to the per-pixel reconstruction sum, as in LDM
+    # Share of each vae-stage batch that is trace images (the windows' steering traces, red lines on black)
+    # instead of camera frames. SVA encodes its trace image with this VAE; the paper's VAE is pretrained on
+    # broad image data, ours only on this project's frames, and one never shown a trace decodes it as a
+    # tabletop (BUILD_NOTES.md, "A VAE that has seen traces"). 0: frames only.
+    trace_fraction: float = 0.0
 
     def __post_init__(self):
         if self.recon_loss not in ("l1", "l2"):
@@ -48,6 +53,8 @@ class VAEConfig:
         for m in self.ch_mult:
             if (self.ch * m) % self.norm_groups:
                 raise ValueError(f"VAEConfig.norm_groups={self.norm_groups} must divide ch*mult={self.ch * m}")
+        if not 0.0 <= self.trace_fraction < 1.0:
+            raise ValueError(f"VAEConfig.trace_fraction must be in [0, 1), got {self.trace_fraction}")
         if self.image_size % self.downsample:
             raise ValueError(f"VAEConfig.image_size={self.image_size} is not divisible by downsample={self.downsample}")
 

@@ -9,6 +9,7 @@ The VAE stage is shared; the others come from the model's family record
 stage      models       loss                                           data
 =========  ===========  =============================================  ==========================
 vae        sva, uva     KL-VAE reconstruction + KL on single frames    every file, train split
+                        (and trace images: VAEConfig.trace_fraction)
 pretrain   sva, uva     video mode only (actionless + robot videos)    every file, as video only
 finetune   sva, uva     one of the five modes per window, drawn with   robot files with actions,
                         SVAConfig.mode_weights; actionless windows     actionless files as video
@@ -128,14 +129,22 @@ def setup(cfg: TrainConfig, stage: str, latent_scale: float | None) -> families.
     return families.Setup(cfg, cfg.model_config(), stage, latent_scale, cached)
 
 
+def vae_trace_count(vcfg: vae_lib.VAEConfig, batch_size: int) -> int:
+    """How many of a vae-stage batch's ``batch_size`` images are trace images (``VAEConfig.trace_fraction``)."""
+    return int(round(vcfg.trace_fraction * batch_size))
+
+
 def _vae_program(cfg: TrainConfig, files: DataFiles) -> Program:
     sc, vcfg = cfg.vae_stage, cfg.vae
     frames_per_window = cfg.data.history + cfg.data.future
-    windows_per_batch = max(1, -(-sc.batch_size // frames_per_window))
+    n_traces = vae_trace_count(vcfg, sc.batch_size)  # one trace image per window
+    n_frames = sc.batch_size - n_traces
+    windows_per_batch = max(1, -(-n_frames // frames_per_window), n_traces)
 
     def inputs(batch):
         frames = np.concatenate([batch["history"], batch["future"]], axis=1)
-        return {"frames": frames.reshape((-1,) + frames.shape[2:])[: sc.batch_size]}
+        frames = frames.reshape((-1,) + frames.shape[2:])[:n_frames]
+        return {"frames": np.concatenate([frames, batch["trace"][:n_traces]]) if n_traces else frames}
 
     def loss(params, frozen, batch, key):
         return vae_lib.loss(params, batch["frames"], key, vcfg)

@@ -190,16 +190,25 @@ def _frames(batch: dict) -> np.ndarray:
 
 
 @functools.partial(jax.jit, static_argnums=2)
-def _reconstruct(params: Any, frames: Array, v: vae_lib.VAEConfig) -> Array:
+def reconstruct(params: Any, frames: Array, v: vae_lib.VAEConfig) -> Array:
     return vae_lib.decode(params, vae_lib.encode(params, frames, v)[0], v)
 
 
 def vae_probe(cfg: TrainConfig, ema: Any, batch: dict) -> tuple[dict, np.ndarray]:
-    """Held-out reconstruction PSNR and a grid of frames over their reconstructions."""
-    frames = _frames(batch)
-    recon = _reconstruct(ema, frames, cfg.vae)
-    metrics = {"valid_psnr": float(video_metrics.psnr(_unit(recon), _unit(frames))), "valid_frames": len(frames)}
-    return metrics, _grid([frames[:8], np.clip(recon[:8], -1, 1)])
+    """Held-out reconstruction PSNR of frames and of the windows' trace images (what SVA encodes with this
+    VAE, whether or not it trained on them), and a grid of each over their reconstructions."""
+    frames, trace = _frames(batch), batch["trace"]
+    recon, trace_recon = reconstruct(ema, frames, cfg.vae), reconstruct(ema, trace, cfg.vae)
+    on_line = np.asarray(trace)[..., 0] > -1.0  # the line's pixels (traces are red on black)
+    line_error = np.abs(np.asarray(_unit(trace_recon)) - np.asarray(_unit(trace)))[..., 0][on_line]
+    metrics = {"valid_psnr": float(video_metrics.psnr(_unit(recon), _unit(frames))), "valid_frames": len(frames),
+               "valid_trace_psnr": float(video_metrics.psnr(_unit(trace_recon), _unit(trace))),
+               # mean |red error| in [0, 1] on the line's pixels alone: a reconstruction that drops the line
+               # (all black) scores the line's mean brightness, however high its PSNR
+               "valid_trace_line_error": float(line_error.mean()) if line_error.size else 0.0,
+               "valid_traces": len(trace)}
+    n = min(8, len(trace))  # as many images in each row of the grid
+    return metrics, _grid([frames[:n], np.clip(recon[:n], -1, 1), trace[:n], np.clip(trace_recon[:n], -1, 1)])
 
 
 def measure_latent_scale(cfg: TrainConfig, ema: Any, train_frames: np.ndarray) -> float:
