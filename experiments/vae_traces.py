@@ -33,6 +33,11 @@ class VAETracesConfig:
     png_dir: str | None = None  # a grid per run: frames, their reconstructions, traces, theirs
 
 
+def to_unit(images) -> np.ndarray:
+    """Images in [-1, 1] (the loader's and the VAE's range) -> [0, 1]."""
+    return (np.asarray(images, np.float32) + 1.0) / 2.0
+
+
 def dim_end(red: np.ndarray) -> np.ndarray:
     """(N, H, W) red in [0, 1] -> (N, 2) x, y of the centroid of each line's dimmest 15 % of pixels."""
     out = np.full((len(red), 2), np.nan)
@@ -73,8 +78,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             batch = trainer.valid_batch(tcfg, programs.data_files(tcfg).all, programs.window_spec(tcfg), stats,
                                         cfg.windows, actionless=True)
         metrics, grid = trainer.vae_probe(tcfg, ema, batch)
-        unit = lambda x: (np.asarray(x) + 1.0) / 2.0  # noqa: E731
-        scores = line_scores(unit(batch["trace"]), unit(trainer.reconstruct(ema, batch["trace"], tcfg.vae)))
+        scores = line_scores(to_unit(batch["trace"]), to_unit(trainer.reconstruct(ema, batch["trace"], tcfg.vae)))
         row = {"run": run, "vae_steps": step, "trace_fraction": tcfg.vae.trace_fraction,
                "image_size": tcfg.vae.image_size, **metrics, **scores}
         print(json.dumps(row), flush=True)
