@@ -269,10 +269,10 @@ def test_vae_stage_trains_on_trace_images_when_asked(data_dir, tmp_path):
     assert images.shape == (8,) + hw
     np.testing.assert_array_equal(images[6:], batch["trace"])  # 2 of 8: the two windows' traces, last
     assert set(np.unique(images[:6])) == {np.float32(0.1), np.float32(0.2)}
-    assert plain.model_inputs(batch)["frames"].shape == (8,) + hw and (plain.model_inputs(batch)["frames"] > 0).all()
+    frames_only = plain.model_inputs(batch)["frames"]
+    assert frames_only.shape == (8,) + hw and (frames_only > 0).all()
     high = dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, trace_fraction=0.75))
     assert programs.build(high, "vae", files, ()).windows_per_batch == 6  # 6 traces need 6 windows
-
 
 
 def test_vae_stage_reports_trace_reconstruction(full_run):
