@@ -347,3 +347,27 @@ def test_gpu_session_script_trains_evaluates_and_resumes_on_the_tiny_preset(data
     assert doc["models"]["sva"]["summary"]["held_out"]["episodes"] == len(TASKS)
     assert doc["models"]["sva"]["eval"]["held_out"]["config"]["render_device"] == "cpu"
     assert set(doc["generate"]["tasks"]) == {t.name for t in TASKS}  # the data's report came back with the results
+
+
+def test_vae_traces_session_script_scores_three_vae_stages_and_resumes(data_dir, tmp_path):
+    """experiments/vae_traces_session.sh on CPU (tiny preset): the frames-only and the two trace-fraction vae
+    stages side by side, scored by experiments.vae_traces; a rerun trains and scores nothing again."""
+    import shutil
+
+    root, data = tmp_path / "session", str(tmp_path / "data")
+    shutil.copytree(data_dir, data)
+    env = dict(os.environ, PRESET="tiny", ROOT=str(root), DATA=data, DEMOS="3", VALID="1", IMAGE_SIZE="16",
+               MAX_EPISODE_STEPS=str(MAX_STEPS), STEPS="2", WINDOWS="4", PYTHONPATH=REPO,
+               PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ["PATH"])
+    first = _session(env, script="vae_traces_session.sh")
+    assert first.returncode == 0 and "done (status 0)" in first.stdout, first.stdout + first.stderr[-3000:]
+    rows = json.load(open(root / "results" / "vae_traces.json"))
+    assert [(os.path.basename(r["run"]), r["trace_fraction"], r["vae_steps"]) for r in rows] == [
+        ("frames800", 0.0, 2), ("trace800", 0.25, 2), ("trace1600", 0.25, 4)]
+    assert all(r["valid_traces"] == 4 and 0.0 <= r["line_iou"] <= 1.0 for r in rows)
+    assert sorted(p.name for p in (root / "results").glob("*.png")) == [
+        f"{n}_vae_traces.png" for n in ("frames800", "trace1600", "trace800")]
+    logs = {p.name: p.read_text() for p in (root / "logs").iterdir()}
+    again = _session(env, script="vae_traces_session.sh")
+    assert again.returncode == 0 and "data: done" not in again.stdout, again.stdout
+    assert {p.name: p.read_text() for p in (root / "logs").iterdir()} == logs
