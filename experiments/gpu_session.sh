@@ -19,14 +19,8 @@
 # Training gets --data.image-size $IMAGE_SIZE (frames are not resized behind the model's back); another size
 # needs the model's sizes in TRAIN_FLAGS too (64: --vae.image-size 64 --vae.ch-mult 1 1 2 4 --dp.crop-size 58).
 set -uo pipefail
-PRESET=${PRESET:-gpu}
-DEMOS=${DEMOS:-50}
-VALID=${VALID:-5}
-IMAGE_SIZE=${IMAGE_SIZE:-128}
-MAX_EPISODE_STEPS=${MAX_EPISODE_STEPS:-}
+source "$(dirname "${BASH_SOURCE[0]}")/recipe_data.sh"  # PRESET DEMOS VALID IMAGE_SIZE MAX_EPISODE_STEPS AFTER_SUCCESS DATA
 ROOT=${ROOT:-runs/$PRESET-session}
-AFTER_SUCCESS=${AFTER_SUCCESS:-0}  # steps the demos go on after their first success (generate --after-success)
-DATA=${DATA:-}  # default (after the dependency check): the trainer's own folder name, DataConfig.resolved_dir
 MODELS=${MODELS:-"sva dp_tr"}
 TIME_LIMIT_S=${TIME_LIMIT_S:-0}
 MEM_FRACTION=${MEM_FRACTION:-0.45}
@@ -42,7 +36,6 @@ RENDER_DEVICE=${RENDER_DEVICE:-auto}  # cpu: frames rendered on the host, no GPU
 CPU_RENDER_FPS=${CPU_RENDER_FPS:-150}
 mkdir -p "$ROOT/logs" "$ROOT/results"
 export PYTHONUNBUFFERED=1
-stamp() { date +%H:%M:%S; }
 echo "$(stamp) start: PRESET=$PRESET DEMOS=$DEMOS IMAGE_SIZE=$IMAGE_SIZE AFTER_SUCCESS=$AFTER_SUCCESS MODELS=\"$MODELS\" RENDER_DEVICE=$RENDER_DEVICE" \
   "TRAIN_FLAGS=\"$TRAIN_FLAGS\" EVAL_FLAGS=\"$EVAL_FLAGS\""  # the end-to-end time runs from this line
 
@@ -51,9 +44,7 @@ deps=$(python -m experiments.check_deps --optional imageio-ffmpeg) || { echo "$(
 if [[ "$deps" == *"missing: imageio-ffmpeg"* && "$VIDEOS" != 0 ]]; then
   echo "$(stamp) dependencies: no imageio-ffmpeg, so no videos (VIDEOS=0)"; VIDEOS=0
 fi
-[[ -n "$DATA" ]] || DATA=$(python -c "import sys; from sva_jax.config import DataConfig
-print(DataConfig(image_size=int(sys.argv[1]), demos=int(sys.argv[2]), after_success=int(sys.argv[3])).resolved_dir())" \
-  "$IMAGE_SIZE" "$DEMOS" "$AFTER_SUCCESS") || { echo "$(stamp) data folder: FAILED"; exit 1; }
+recipe_data_dir || exit 1
 
 bench_models() {  # train-step benchmark with and without the latent cache, while the demos are generated
   for c in latent-cache no-latent-cache; do
@@ -74,13 +65,7 @@ if [[ "$RENDER_DEVICE" == auto ]]; then
   echo "$(stamp) render device: $RENDER_DEVICE (the host CPU renders $fps frames/s; cpu from $CPU_RENDER_FPS)"
 fi
 
-if [[ ! -f "$DATA/generate_report.json" ]]; then
-  echo "$(stamp) data: generating into $DATA"
-  XLA_PYTHON_CLIENT_MEM_FRACTION=${GEN_MEM_FRACTION:-0.6} python -m sva_jax.data.generate --suite tiny --demos "$DEMOS" --valid "$VALID" --image-size "$IMAGE_SIZE" \
-    --out "$DATA" --render-device "$RENDER_DEVICE" ${MAX_EPISODE_STEPS:+--max-steps "$MAX_EPISODE_STEPS"} --after-success "$AFTER_SUCCESS" \
-    >"$ROOT/logs/generate.log" 2>&1 || { echo "$(stamp) data: FAILED (see $ROOT/logs/generate.log)"; exit 1; }
-  echo "$(stamp) data: done"
-fi
+recipe_data || exit 1
 cp "$DATA/generate_report.json" "$ROOT/results/generate_report.json"  # comes back with the results
 
 train_one() {

@@ -7,14 +7,10 @@
 #
 #   ROOT=runs/vae-traces-session bash experiments/vae_traces_session.sh
 #   (poll_session.sh with the same ROOT follows it and archives $ROOT/results)
-# PRESET / DEMOS / VALID / IMAGE_SIZE / MAX_EPISODE_STEPS / DATA / STEPS / WINDOWS / TRAIN_FLAGS: other sizes (the CPU
-# test uses tiny).
+# PRESET / DEMOS / VALID / IMAGE_SIZE / MAX_EPISODE_STEPS / AFTER_SUCCESS / DATA (experiments/recipe_data.sh, as for
+# gpu_session.sh) / STEPS / WINDOWS / TRAIN_FLAGS: other sizes (the CPU test uses tiny).
 set -uo pipefail
-PRESET=${PRESET:-gpu}
-DEMOS=${DEMOS:-50}
-VALID=${VALID:-5}
-IMAGE_SIZE=${IMAGE_SIZE:-128}
-MAX_EPISODE_STEPS=${MAX_EPISODE_STEPS:-}
+source "$(dirname "${BASH_SOURCE[0]}")/recipe_data.sh"  # PRESET DEMOS VALID IMAGE_SIZE MAX_EPISODE_STEPS AFTER_SUCCESS DATA
 STEPS=${STEPS:-800}  # the gpu preset's vae stage
 FRACTION=${FRACTION:-0.25}
 WINDOWS=${WINDOWS:-64}  # held-out windows scored
@@ -23,26 +19,16 @@ ROOT=${ROOT:-runs/vae-traces-session}
 RENDER_DEVICE=${RENDER_DEVICE:-cpu}  # an H100 / H200 host's 16 cores render ~300 frames/s (gpu_session.sh)
 mkdir -p "$ROOT/logs" "$ROOT/results"
 export PYTHONUNBUFFERED=1
-stamp() { date +%H:%M:%S; }
 echo "$(stamp) start: PRESET=$PRESET DEMOS=$DEMOS IMAGE_SIZE=$IMAGE_SIZE STEPS=$STEPS FRACTION=$FRACTION"
-DATA=${DATA:-$(python -c "import sys; from sva_jax.config import DataConfig
-print(DataConfig(image_size=int(sys.argv[1]), demos=int(sys.argv[2])).resolved_dir())" "$IMAGE_SIZE" "$DEMOS")} \
-  || { echo "$(stamp) data folder: FAILED"; exit 1; }
-if [[ ! -f "$DATA/generate_report.json" ]]; then
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.6 python -m sva_jax.data.generate --suite tiny --demos "$DEMOS" --valid "$VALID" \
-    --image-size "$IMAGE_SIZE" --out "$DATA" --render-device "$RENDER_DEVICE" \
-    ${MAX_EPISODE_STEPS:+--max-steps "$MAX_EPISODE_STEPS"} >"$ROOT/logs/generate.log" 2>&1 \
-    || { echo "$(stamp) data: FAILED (see $ROOT/logs/generate.log)"; exit 1; }
-  echo "$(stamp) data: done"
-fi
+recipe_data_dir && recipe_data || exit 1
 
 vae_run() {  # NAME, then sva_jax.train flags of its own
   local name=$1 run="$ROOT/$1" resume=(); shift
   [[ -f "$run/vae/done.json" ]] && return 0
   [[ -f "$run/config.json" ]] && resume=(--resume)
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 python -m sva_jax.train --preset "$PRESET" --model sva --stage vae \
-    --run-dir "$run" --data.data-dir "$DATA" --data.image-size "$IMAGE_SIZE" "${resume[@]}" $TRAIN_FLAGS "$@" \
-    >>"$ROOT/logs/train-$name.log" 2>&1
+    --run-dir "$run" --data.data-dir "$DATA" --data.image-size "$IMAGE_SIZE" --data.after-success "$AFTER_SUCCESS" \
+    "${resume[@]}" $TRAIN_FLAGS "$@" >>"$ROOT/logs/train-$name.log" 2>&1
 }
 runs=(frames800 trace800 trace1600)
 pids=()
