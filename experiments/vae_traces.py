@@ -3,7 +3,7 @@
     python -m experiments.vae_traces RUN [RUN ...] [--windows 64] [--out vae_traces.json] [--png-dir DIR]
 
 SVA encodes its trace image (a red line fading 1.0 -> 0.5 along its length, on black) with the run's own
-VAE. Per run, on the same held-out windows: what the vae stage reports (``trainer.vae_probe``: frame PSNR,
+VAE. Per run, on the same held-out windows: what the vae stage reports (``trainer.vae_scores``: frame PSNR,
 trace PSNR, the red error on the line's pixels), plus the overlap of the line with its reconstruction (IoU
 of pixels whose red is above 0.2) and how far the reconstruction's dim end, where the trace ends, lies from
 the true one (the centroid of the line's dimmest 15 % of pixels, in pixels; NaN where nothing is left).
@@ -33,11 +33,6 @@ class VAETracesConfig:
     png_dir: str | None = None  # a grid per run: frames, their reconstructions, traces, theirs
 
 
-def to_unit(images) -> np.ndarray:
-    """Images in [-1, 1] (the loader's and the VAE's range) -> [0, 1]."""
-    return (np.asarray(images, np.float32) + 1.0) / 2.0
-
-
 def dim_end(red: np.ndarray) -> np.ndarray:
     """(N, H, W) red in [0, 1] -> (N, 2) x, y of the centroid of each line's dimmest 15 % of pixels."""
     out = np.full((len(red), 2), np.nan)
@@ -63,7 +58,7 @@ def line_scores(trace: np.ndarray, recon: np.ndarray) -> dict:
 def main(argv: Sequence[str] | None = None) -> None:
     cfg = cli.parse(VAETracesConfig, argv, prog="python -m experiments.vae_traces")
     runtime.configure()
-    from sva_jax.data import windows
+    from sva_jax.data import loader, windows
     from sva_jax.train import checkpoint as ckpt_lib
     from sva_jax.train import programs, trainer
 
@@ -77,8 +72,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             stats = windows.ActionStats.load(os.path.join(run, "action_stats.json"))
             batch = trainer.valid_batch(tcfg, programs.data_files(tcfg).all, programs.window_spec(tcfg), stats,
                                         cfg.windows, actionless=True)
-        metrics, grid = trainer.vae_probe(tcfg, ema, batch)
-        scores = line_scores(to_unit(batch["trace"]), to_unit(trainer.reconstruct(ema, batch["trace"], tcfg.vae)))
+        frames, recon, trace, trace_recon = trainer.vae_reconstructions(tcfg, ema, batch)
+        metrics, grid = trainer.vae_scores(frames, recon, trace, trace_recon)
+        scores = line_scores(*(loader.images_to_unit(np.asarray(x)) for x in (trace, trace_recon)))
         row = {"run": run, "vae_steps": step, "trace_fraction": tcfg.vae.trace_fraction,
                "image_size": tcfg.vae.image_size, **metrics, **scores}
         print(json.dumps(row), flush=True)

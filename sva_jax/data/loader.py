@@ -50,6 +50,12 @@ def images_to_float(images: Any) -> Any:
     return images.astype(np.float32) / 127.5 - 1.0
 
 
+def images_to_unit(images: Any) -> Any:
+    """Images in the model's range [-1, 1] (NumPy or JAX arrays; a decoder's may overshoot) -> float32 in
+    [0, 1], clipped: the range of the metrics and of saved pictures."""
+    return ((images.astype(np.float32) + 1.0) * 0.5).clip(0.0, 1.0)
+
+
 class Loader:
     """Iterator of batches: dict of fixed-shape NumPy arrays, prefetched by background threads.
 

@@ -207,7 +207,7 @@ def open_loop_metrics(bundle, paths: Sequence[str], num_windows: int = 256, batc
         masks.append(np.stack([w.action_mask for w in batch[:real]]))
         if video is not None:
             future, _ = video(history, hmask, trace, lang, k_vid)
-            fut_pred.append(np.clip((np.asarray(future, np.float32)[:real] + 1.0) * 0.5, 0.0, 1.0))
+            fut_pred.append(loader.images_to_unit(np.asarray(future)[:real]))
             fut_true.append(np.stack([w.future for w in batch[:real]]).astype(np.float32) / 255.0)
             fut_mask.append(np.stack([w.future_mask for w in batch[:real]]))
     pred, target, amask = np.concatenate(preds), np.concatenate(targets), np.concatenate(masks)

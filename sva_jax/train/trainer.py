@@ -29,7 +29,7 @@ from sva_jax.config import STAGES, TrainConfig
 from sva_jax.data import generate as generate_lib
 from sva_jax.data import hdf5, windows
 from sva_jax.data import latents as latents_lib
-from sva_jax.data.loader import Loader, Source, images_to_float
+from sva_jax.data.loader import Loader, Source, images_to_float, images_to_unit
 from sva_jax.logging.mcap_log import McapLogger
 from sva_jax.metrics import action as action_metrics
 from sva_jax.metrics import video as video_metrics
@@ -165,13 +165,9 @@ def _host_seed(seed: int, stage: str) -> int:
 
 
 # -------------------------------------------------------------------- evaluation
-def _unit(x: Array) -> Array:
-    return jnp.clip((jnp.asarray(x, jnp.float32) + 1.0) * 0.5, 0.0, 1.0)
-
-
 def _grid(rows: list[np.ndarray]) -> np.ndarray:
     """Rows of (N, H, W, 3) images in [-1, 1] -> one uint8 image."""
-    grid = np.concatenate([np.concatenate(list(np.asarray(_unit(r))), axis=1) for r in rows], axis=0)
+    grid = np.concatenate([np.concatenate(list(np.asarray(images_to_unit(r))), axis=1) for r in rows], axis=0)
     return np.round(grid * 255.0).astype(np.uint8)
 
 
@@ -194,15 +190,25 @@ def reconstruct(params: Any, frames: Array, v: vae_lib.VAEConfig) -> Array:
     return vae_lib.decode(params, vae_lib.encode(params, frames, v)[0], v)
 
 
+def vae_reconstructions(cfg: TrainConfig, ema: Any, batch: dict) -> tuple[np.ndarray, Array, np.ndarray, Array]:
+    """A batch of windows' frames, their reconstructions, its trace images and theirs."""
+    frames, trace = _frames(batch), batch["trace"]
+    return frames, reconstruct(ema, frames, cfg.vae), trace, reconstruct(ema, trace, cfg.vae)
+
+
 def vae_probe(cfg: TrainConfig, ema: Any, batch: dict) -> tuple[dict, np.ndarray]:
     """Held-out reconstruction PSNR of frames and of the windows' trace images (what SVA encodes with this
     VAE, whether or not it trained on them), and a grid of each over their reconstructions."""
-    frames, trace = _frames(batch), batch["trace"]
-    recon, trace_recon = reconstruct(ema, frames, cfg.vae), reconstruct(ema, trace, cfg.vae)
+    return vae_scores(*vae_reconstructions(cfg, ema, batch))
+
+
+def vae_scores(frames: np.ndarray, recon: Array, trace: np.ndarray, trace_recon: Array) -> tuple[dict, np.ndarray]:
+    """:func:`vae_probe`'s metrics and grid from :func:`vae_reconstructions`."""
     on_line = np.asarray(trace)[..., 0] > -1.0  # the line's pixels (traces are red on black)
-    line_error = np.abs(np.asarray(_unit(trace_recon)) - np.asarray(_unit(trace)))[..., 0][on_line]
-    metrics = {"valid_psnr": float(video_metrics.psnr(_unit(recon), _unit(frames))), "valid_frames": len(frames),
-               "valid_trace_psnr": float(video_metrics.psnr(_unit(trace_recon), _unit(trace))),
+    line_error = np.abs(np.asarray(images_to_unit(trace_recon)) - np.asarray(images_to_unit(trace)))[..., 0][on_line]
+    metrics = {"valid_psnr": float(video_metrics.psnr(images_to_unit(recon), images_to_unit(frames))),
+               "valid_frames": len(frames),
+               "valid_trace_psnr": float(video_metrics.psnr(images_to_unit(trace_recon), images_to_unit(trace))),
                # mean |red error| in [0, 1] on the line's pixels alone: a reconstruction that drops the line
                # (all black) scores the line's mean brightness, however high its PSNR
                "valid_trace_line_error": float(line_error.mean()) if line_error.size else 0.0,
@@ -248,7 +254,7 @@ def evaluate_policy(cfg: TrainConfig, program: programs.Program, act: Callable, 
     if labelled.any():
         metrics["valid_joint_action_mse"] = mse(joint)
     future = np.asarray(future)
-    metrics["valid_video_psnr"] = float(video_metrics.psnr(_unit(future), _unit(batch["future"])))
+    metrics["valid_video_psnr"] = float(video_metrics.psnr(images_to_unit(future), images_to_unit(batch["future"])))
     n = min(4, len(future))
     image = _grid([batch["history"][:n, -1], *[np.clip(future[:n, k], -1, 1) for k in range(future.shape[1])],
                    *[batch["future"][:n, k] for k in range(future.shape[1])]])
