@@ -10,7 +10,10 @@
   * train step time, samples/s, FLOPs per step (XLA cost analysis) and MFU of the SVA finetune step
     (VAE encoding of all frames included) at the preset's batch size,
   * ``predict_actions`` latency at batch 1 with 100 DDPM steps,
-  * ``predict_video_and_actions`` latency at batch 1 (MaskGIT iterations x diffusion steps, VAE decode).
+  * ``predict_video_and_actions`` latency at batch 1 (MaskGIT iterations x diffusion steps, VAE decode),
+  * with ``--profile-steps N``, where the train step's time goes: N steps traced with ``jax.profiler``
+    and the device's time per step summed by HLO op, by kernel and by kind of work (matmul / attention /
+    other fusions / copies), next to the step's wall time (the rest is the device waiting).
 ``vae`` trains the preset's VAE stage for a wall-clock budget on the preset's dataset (generated
 first if missing) and reports held-out reconstruction PSNR.
 Numbers are printed and written as JSON.
@@ -21,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import platform
+import re
 import sys
 import time
 from typing import Literal
@@ -184,8 +188,77 @@ class ModelBench:
     latency_repeats: int = 20
     inference_steps: int = 100  # DDPM steps of the action (and video) diffusion at inference
     latent_cache: bool = True  # SVA / UVA: history / future as cached VAE moments (False: encoded every step)
+    profile_steps: int = 0  # train steps traced with jax.profiler, summarized into the JSON's "profile" (0: none)
+    profile_dir: str | None = None  # where the raw trace goes (default: a temporary folder, removed after)
+    top_ops: int = 25  # rows of the profile's per-op and per-kernel tables
     seed: int = 0
     out: str | None = None
+
+    def __post_init__(self):
+        if self.profile_steps < 0 or self.top_ops < 1:
+            raise ValueError("--profile-steps must be >= 0 and --top-ops >= 1")
+
+
+# Kinds of device work, by the kernel's (or, on CPU, the HLO op's) name; the first pattern that matches wins.
+WORK_KINDS = (
+    ("attention", re.compile(r"fmha|flash|attention|sdpa|softmax", re.I)),
+    ("matmul", re.compile(r"gemm|xmma|cublas|cutlass|matmul|dot|conv|wgmma", re.I)),
+    ("copy", re.compile(r"memcpy|memset|copy|transpose", re.I)),
+)
+
+
+def work_kind(name: str) -> str:
+    return next((kind for kind, pattern in WORK_KINDS if pattern.search(name)), "other")
+
+
+def summarize_trace(trace_dir: str, steps: int, top: int = 25) -> dict:
+    """Device time per step in a ``jax.profiler`` trace (its ``perfetto_trace.json.gz``) of ``steps`` steps.
+
+    On a GPU the device's stream lines hold the kernels (named by CUDA, each with its HLO op in ``args``);
+    the device's "XLA Ops" line, where there is one, repeats them per op and is left out so nothing counts
+    twice. On a CPU the host's XLA threads hold the ops. Returns totals per kernel, per HLO op and per kind
+    of work (:data:`WORK_KINDS`), in milliseconds per step, largest first.
+    """
+    import glob
+    import gzip
+    import json as json_lib
+
+    paths = sorted(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True))
+    if not paths:
+        raise FileNotFoundError(f"{trace_dir}: no perfetto_trace.json.gz (jax.profiler wrote no trace)")
+    with gzip.open(paths[-1]) as f:
+        doc = json_lib.load(f)
+    events = doc["traceEvents"] if isinstance(doc, dict) else doc
+    procs = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
+    threads = {(e["pid"], e["tid"]): e["args"]["name"] for e in events
+               if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    devices = {pid for pid, name in procs.items() if name.startswith("/device:")}
+    kernels: dict[str, list] = {}
+    ops: dict[str, float] = {}
+    for e in events:
+        if e.get("ph") != "X" or "hlo_op" not in e.get("args", {}):
+            continue
+        if devices and e["pid"] not in devices:
+            continue
+        if threads.get((e["pid"], e.get("tid")), "") in ("XLA Ops", "XLA Modules"):
+            continue
+        ms = e.get("dur", 0.0) / 1e3 / steps
+        row = kernels.setdefault(e["name"], [0.0, 0])
+        row[0] += ms
+        row[1] += 1
+        ops[e["args"]["hlo_op"]] = ops.get(e["args"]["hlo_op"], 0.0) + ms
+    kinds: dict[str, float] = {}
+    for name, (ms, _) in kernels.items():
+        kinds[work_kind(name)] = kinds.get(work_kind(name), 0.0) + ms
+    ranked = sorted(kernels.items(), key=lambda kv: -kv[1][0])
+    return {
+        "steps": steps, "source": "device" if devices else "host",
+        "busy_ms_per_step": sum(ms for ms, _ in kernels.values()),
+        "by_kind_ms": dict(sorted(kinds.items(), key=lambda kv: -kv[1])),
+        "kernels": [{"name": n[:200], "kind": work_kind(n), "ms": ms, "calls_per_step": c / steps}
+                    for n, (ms, c) in ranked[:top]],
+        "hlo_ops": [{"op": n, "ms": ms} for n, ms in sorted(ops.items(), key=lambda kv: -kv[1])[:top]],
+    }
 
 
 def _median_latency(fn, args, repeats: int) -> float:
@@ -264,6 +337,9 @@ def bench_models(b: ModelBench) -> dict:
     print(f"{b.model} ({n_params / 1e6:.1f} M params) train step at batch {n}: {step_s * 1e3:.1f} ms, "
           f"{n / step_s:,.0f} samples/s, MFU {results['train']['mfu']}", flush=True)
     _write_json(b.out, results)
+    if b.profile_steps:
+        state = _profile_steps(b, compiled, state, frozen, batch, results)
+        _write_json(b.out, results)
 
     ema = state["ema"]
     lang = program.text[images["language_id"][:1]]
@@ -286,6 +362,33 @@ def bench_models(b: ModelBench) -> dict:
         print(f"predict_video_and_actions batch 1: {results['predict_video_and_actions']['latency_s']:.3f} s",
               flush=True)
     return results
+
+
+def _profile_steps(b: ModelBench, compiled, state, frozen, batch, results: dict):
+    """Trace ``b.profile_steps`` train steps; their summary goes into ``results["profile"]``."""
+    import shutil
+    import tempfile
+
+    trace_dir = b.profile_dir or tempfile.mkdtemp(prefix="sva_jax_profile_")
+    try:
+        with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+            for _ in range(b.profile_steps):
+                state, m = compiled(state, frozen, batch)
+            jax.block_until_ready(m)
+        prof = summarize_trace(trace_dir, b.profile_steps, b.top_ops)
+    finally:
+        if b.profile_dir is None:
+            shutil.rmtree(trace_dir, ignore_errors=True)
+    step_ms = results["train"]["step_s"] * 1e3
+    prof["step_ms"] = step_ms
+    prof["busy_share"] = prof["busy_ms_per_step"] / step_ms
+    results["profile"] = prof
+    kinds = ", ".join(f"{k} {v:.1f}" for k, v in prof["by_kind_ms"].items())
+    print(f"profile ({prof['source']}, {b.profile_steps} steps): busy {prof['busy_ms_per_step']:.1f} of "
+          f"{step_ms:.1f} ms a step; ms by kind: {kinds}", flush=True)
+    for row in prof["kernels"][:10]:
+        print(f"  {row['ms']:8.2f} ms  x{row['calls_per_step']:<5.0f} {row['kind']:9s} {row['name'][:90]}", flush=True)
+    return state
 
 
 @dataclasses.dataclass(frozen=True)

@@ -32,3 +32,50 @@ def test_bench_refuses_bad_flags_in_one_line_before_compiling(argv, names, tmp_p
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {names}"), err
     assert not (tmp_path / "x.json").exists()
+
+
+def _write_trace(folder, events):
+    import gzip
+    path = folder / "plugins" / "profile" / "run" / "perfetto_trace.json.gz"
+    path.parent.mkdir(parents=True)
+    with gzip.open(path, "wt") as f:
+        json.dump({"traceEvents": events}, f)
+
+
+def test_profile_summary_counts_each_gpu_kernel_once_per_step_by_kind(tmp_path):
+    meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+            {"ph": "M", "name": "thread_name", "pid": 1, "tid": 7, "args": {"name": "Stream #13(Compute)"}},
+            {"ph": "M", "name": "thread_name", "pid": 1, "tid": 8, "args": {"name": "XLA Ops"}},
+            {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/host:CPU"}}]
+    def ev(pid, tid, name, op, dur):
+        return {"ph": "X", "pid": pid, "tid": tid, "name": name, "dur": dur, "args": {"hlo_op": op}}
+    kernels = [ev(1, 7, "sm90_xmma_gemm_bf16bf16_bf16f32", "cublas-gemm.3", 3000.0),
+               ev(1, 7, "loop_add_fusion", "add_fusion.1", 500.0),
+               ev(1, 7, "flash_fwd_kernel", "custom-call.2", 1000.0)]
+    ops_line = [ev(1, 8, "cublas-gemm.3", "cublas-gemm.3", 3000.0)]  # the same work, per op: not counted again
+    host = [ev(2, 9, "dot.1", "dot.1", 99_000.0)]  # host XLA events are ignored when a device traced
+    _write_trace(tmp_path, meta + kernels * 2 + ops_line * 2 + host)  # two steps
+    prof = bench.summarize_trace(str(tmp_path), steps=2, top=2)
+    assert prof["source"] == "device"
+    assert prof["busy_ms_per_step"] == pytest.approx(4.5)
+    assert prof["by_kind_ms"] == pytest.approx({"matmul": 3.0, "attention": 1.0, "other": 0.5})
+    assert list(prof["by_kind_ms"]) == ["matmul", "attention", "other"]  # largest first
+    assert [k["name"] for k in prof["kernels"]] == ["sm90_xmma_gemm_bf16bf16_bf16f32", "flash_fwd_kernel"]
+    assert prof["kernels"][0]["calls_per_step"] == 1
+    assert prof["hlo_ops"][0] == {"op": "cublas-gemm.3", "ms": pytest.approx(3.0)}
+
+
+def test_profile_summary_of_a_real_cpu_trace_finds_the_matmul(tmp_path):
+    import jax
+    import jax.numpy as jnp
+    f = jax.jit(lambda x: jnp.tanh(x @ x).sum())
+    x = jnp.ones((256, 256))
+    f(x).block_until_ready()
+    with jax.profiler.trace(str(tmp_path), create_perfetto_trace=True):
+        for _ in range(2):
+            f(x).block_until_ready()
+    prof = bench.summarize_trace(str(tmp_path), steps=2)
+    assert prof["source"] == "host" and prof["busy_ms_per_step"] > 0
+    assert prof["by_kind_ms"].get("matmul", 0) > 0
+    with pytest.raises(FileNotFoundError, match="no perfetto_trace"):
+        bench.summarize_trace(str(tmp_path / "empty"), steps=1)
