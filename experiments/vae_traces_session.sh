@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# Does the `gpu` preset's VAE learn the trace line at 128x128? The recipe's demos, then three vae stages side by
-# side on the one GPU, then `python -m experiments.vae_traces` on all three (line IoU, where the trace ends):
+# Does the `gpu` preset's VAE learn the trace line at 128x128? The recipe's demos, then three vae stages one
+# after another, then `python -m experiments.vae_traces` on all three (line IoU, where the trace ends):
 #   frames800: frames only, $STEPS steps (the 41 / 90 run's VAE)   trace800: trace fraction $FRACTION, $STEPS steps
 #   trace1600: trace fraction $FRACTION, twice the steps
-# Resumable like gpu_session.sh (a step whose output exists is skipped); about 6 min after start on an H100.
+# Resumable like gpu_session.sh (a step whose output exists is skipped); about 9 min on an H100 (data 2 min 48 s,
+# then 3,200 VAE steps at about 8.5 a second and their compiles; estimated from the recipe's VAE stage).
 #
 #   ROOT=runs/vae-traces-session bash experiments/vae_traces_session.sh
 #   (poll_session.sh with the same ROOT follows it and archives $ROOT/results)
@@ -26,17 +27,18 @@ vae_run() {  # NAME, then sva_jax.train flags of its own
   local name=$1 run="$ROOT/$1" resume=(); shift
   [[ -f "$run/vae/done.json" ]] && return 0
   [[ -f "$run/config.json" ]] && resume=(--resume)
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.3 python -m sva_jax.train --preset "$PRESET" --model sva --stage vae \
+  python -m sva_jax.train --preset "$PRESET" --model sva --stage vae \
     --run-dir "$run" --data.data-dir "$DATA" --data.image-size "$IMAGE_SIZE" --data.after-success "$AFTER_SUCCESS" \
     "${resume[@]}" $TRAIN_FLAGS "$@" >>"$ROOT/logs/train-$name.log" 2>&1
 }
+# One after another: three side by side on one H100 had not logged a step 7 minutes after the data (each
+# still compiling, its autotuner timing kernels on a GPU the other two kept busy); the two later ones load
+# the first's compiled program from JAX's persistent cache where their shapes match.
 runs=(frames800 trace800 trace1600)
-pids=()
-vae_run frames800 --vae-stage.steps "$STEPS" & pids+=($!)
-vae_run trace800 --vae-stage.steps "$STEPS" --vae.trace-fraction "$FRACTION" & pids+=($!)
-vae_run trace1600 --vae-stage.steps $((2 * STEPS)) --vae.trace-fraction "$FRACTION" & pids+=($!)
 status=0
-for p in "${pids[@]}"; do wait "$p" || status=1; done
+vae_run frames800 --vae-stage.steps "$STEPS" && echo "$(stamp) vae frames800: done" || status=1
+vae_run trace800 --vae-stage.steps "$STEPS" --vae.trace-fraction "$FRACTION" && echo "$(stamp) vae trace800: done" || status=1
+vae_run trace1600 --vae-stage.steps $((2 * STEPS)) --vae.trace-fraction "$FRACTION" && echo "$(stamp) vae trace1600: done" || status=1
 echo "$(stamp) vae stages: status $status"
 if (( status == 0 )) && [[ ! -f "$ROOT/results/vae_traces.json" ]]; then
   python -m experiments.vae_traces "${runs[@]/#/$ROOT/}" --windows "$WINDOWS" --out "$ROOT/results/vae_traces.json" \

@@ -188,9 +188,12 @@ class ModelBench:
     latency_repeats: int = 20
     inference_steps: int = 100  # DDPM steps of the action (and video) diffusion at inference
     latent_cache: bool = True  # SVA / UVA: history / future as cached VAE moments (False: encoded every step)
+    # SVA / UVA: the video head on every window, as if any window could lack actions (the step's cost before
+    # sample_modes put the video modes first), for a before / after on one machine
+    full_video_head: bool = False
     profile_steps: int = 0  # train steps traced with jax.profiler, summarized into the JSON's "profile" (0: none)
     profile_dir: str | None = None  # where the raw trace goes (default: a temporary folder, removed after)
-    top_ops: int = 25  # rows of the profile's per-op and per-kernel tables
+    top_ops: int = 40  # rows of the profile's per-op and per-kernel tables
     seed: int = 0
     out: str | None = None
 
@@ -202,7 +205,8 @@ class ModelBench:
 # Kinds of device work, by the kernel's (or, on CPU, the HLO op's) name; the first pattern that matches wins.
 WORK_KINDS = (
     ("attention", re.compile(r"fmha|flash|attention|sdpa|softmax", re.I)),
-    ("matmul", re.compile(r"gemm|xmma|cublas|cutlass|matmul|dot|conv|wgmma", re.I)),
+    # cuBLAS's nvjet_* and *gemm* kernels, cuDNN's convolutions (implicit_gemm); not "convert" fusions
+    ("matmul", re.compile(r"gemm|xmma|nvjet|cublas|cutlass|matmul|wgmma|dot|conv(?!ert)", re.I)),
     ("copy", re.compile(r"memcpy|memset|copy|transpose", re.I)),
 )
 
@@ -288,7 +292,8 @@ def bench_models(b: ModelBench) -> dict:
     cfg = dataclasses.replace(cfg, finetune=sc)
     d = cfg.data
     key = jax.random.PRNGKey(b.seed)
-    program = programs.build(cfg, "finetune", programs.DataFiles((), ()), ("a task",), latent_scale=1.0)
+    program = programs.build(cfg, "finetune", programs.DataFiles((), ()), ("a task",), latent_scale=1.0,
+                             actionless_windows=b.full_video_head)
     frozen = {s: programs.build(cfg, s, programs.DataFiles((), ()), ()).init(key) for s in cfg.family.frozen_stages}
     n, hw = sc.batch_size, (d.image_size, d.image_size, 3)
     rng = np.random.default_rng(b.seed)
@@ -329,7 +334,7 @@ def bench_models(b: ModelBench) -> dict:
     results: dict = {
         "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
         "preset": b.preset, "model": b.model, "bf16": cfg.bf16, "params": n_params,
-        "latent_cache": program.cached_latents,
+        "latent_cache": program.cached_latents, "full_video_head": b.full_video_head,
         "train": {"batch_size": n, "step_s": step_s, "samples_per_s": n / step_s, "compile_s": compile_s,
                   "flops_per_step": flops, "mfu": (flops / step_s / peak) if flops and peak else None,
                   "loss": float(m["loss"])},

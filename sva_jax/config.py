@@ -240,7 +240,9 @@ def _gpu() -> TrainConfig:
         data=DataConfig(num_workers=12, prefetch=8),
         vae_stage=StageConfig(steps=800, batch_size=64, lr=2e-4, warmup_steps=100),
         pretrain=StageConfig(steps=400, batch_size=64, lr=2e-4, warmup_steps=50),
-        finetune=StageConfig(steps=4000, batch_size=64, lr=2e-4, warmup_steps=200),
+        # 5,000 steps of the 57.6 ms SVA step take the time 4,000 took at 76.8 ms, before the video head ran
+        # on the video-mode windows only (BUILD_NOTES.md, "Where the finetune step's time goes")
+        finetune=StageConfig(steps=5000, batch_size=64, lr=2e-4, warmup_steps=200),
     )
 
 

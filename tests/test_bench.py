@@ -49,20 +49,23 @@ def test_profile_summary_counts_each_gpu_kernel_once_per_step_by_kind(tmp_path):
             {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/host:CPU"}}]
     def ev(pid, tid, name, op, dur):
         return {"ph": "X", "pid": pid, "tid": tid, "name": name, "dur": dur, "args": {"hlo_op": op}}
-    kernels = [ev(1, 7, "sm90_xmma_gemm_bf16bf16_bf16f32", "cublas-gemm.3", 3000.0),
-               ev(1, 7, "loop_add_fusion", "add_fusion.1", 500.0),
-               ev(1, 7, "flash_fwd_kernel", "custom-call.2", 1000.0)]
+    kernels = [ev(1, 7, "sm90_xmma_gemm_bf16bf16_bf16f32", "cublas-gemm.3", 2000.0),
+               ev(1, 7, "nvjet_sm90_tst_128x160_64x5_2x1_v_bz_NNT", "command_buffer_9", 1000.0),  # cuBLAS
+               ev(1, 7, "loop_compare_convert_select_fusion", "command_buffer_9", 300.0),  # not a convolution
+               ev(1, 7, "loop_add_fusion", "add_fusion.1", 100.0),
+               ev(1, 7, "flash_fwd_kernel", "custom-call.2", 1100.0)]
     ops_line = [ev(1, 8, "cublas-gemm.3", "cublas-gemm.3", 3000.0)]  # the same work, per op: not counted again
     host = [ev(2, 9, "dot.1", "dot.1", 99_000.0)]  # host XLA events are ignored when a device traced
     _write_trace(tmp_path, meta + kernels * 2 + ops_line * 2 + host)  # two steps
     prof = bench.summarize_trace(str(tmp_path), steps=2, top=2)
     assert prof["source"] == "device"
     assert prof["busy_ms_per_step"] == pytest.approx(4.5)
-    assert prof["by_kind_ms"] == pytest.approx({"matmul": 3.0, "attention": 1.0, "other": 0.5})
+    assert prof["by_kind_ms"] == pytest.approx({"matmul": 3.0, "attention": 1.1, "other": 0.4})
     assert list(prof["by_kind_ms"]) == ["matmul", "attention", "other"]  # largest first
     assert [k["name"] for k in prof["kernels"]] == ["sm90_xmma_gemm_bf16bf16_bf16f32", "flash_fwd_kernel"]
     assert prof["kernels"][0]["calls_per_step"] == 1
-    assert prof["hlo_ops"][0] == {"op": "cublas-gemm.3", "ms": pytest.approx(3.0)}
+    assert prof["hlo_ops"][0] == {"op": "cublas-gemm.3", "ms": pytest.approx(2.0)}
+    assert prof["hlo_ops"][1] == {"op": "command_buffer_9", "ms": pytest.approx(1.3)}  # kernels of one op add up
 
 
 def test_profile_summary_of_a_real_cpu_trace_finds_the_matmul(tmp_path):

@@ -124,3 +124,29 @@ def test_flop_count_of_matmuls_convolutions_and_loops():
     assert count_flops(loop, a, b) == 7 * 2 * 4 * 8 * 16 * 16
     # the gradient of a matmul costs two more of the same size
     assert count_flops(jax.grad(lambda a, b: jnp.sum((a @ b) ** 2), argnums=(0, 1)), a, b) == 3 * 2 * 4 * 8 * 16 * 32
+
+
+def test_flops_by_module_scope_and_pass_add_up_to_the_count():
+    import flax.linen as nn
+
+    from sva_jax.train.flops import flops_by_scope, scope_of
+
+    class Net(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            x = nn.Dense(32, name="wide")(x)
+            return nn.Dense(4, name="narrow")(jax.nn.relu(x))
+
+    net, x = Net(), jnp.ones((8, 16))
+    params = net.init(jax.random.PRNGKey(0), x)
+    grad = jax.grad(lambda p, x: jnp.sum(net.apply(p, x) ** 2))
+    rows = flops_by_scope(grad, params, x)
+    assert rows == {"Net/wide": {"forward": 2 * 8 * 16 * 32, "backward": 2 * 8 * 16 * 32},  # no grad for x
+                    "Net/narrow": {"forward": 2 * 8 * 32 * 4, "backward": 2 * 2 * 8 * 32 * 4}}
+    assert list(rows) == ["Net/wide", "Net/narrow"]  # largest first
+    assert sum(sum(r.values()) for r in rows.values()) == count_flops(grad, params, x)
+    assert flops_by_scope(grad, params, x, depth=1) == {"Net": {"forward": 8 * 16 * 64 + 8 * 32 * 8,
+                                                                "backward": 8 * 16 * 64 + 8 * 32 * 16}}
+    assert scope_of("transpose(jvp(SVANet))/encoder_0/attn/qkv", 2) == ("SVANet/encoder_0", True)
+    assert scope_of("jvp(SVANet)/video_head", 3) == ("SVANet/video_head", False)
+    assert scope_of("", 2) == ("(top level)", False)

@@ -158,6 +158,53 @@ def test_sva_mode_weights_set_how_often_each_mode_is_drawn():
             sva_lib.SVAConfig.tiny(mode_weights=bad)
 
 
+def test_sva_modes_put_every_video_mode_in_the_leading_windows_at_the_configured_rates():
+    model = sva_setup("channel").model
+    video = list(sva_lib.VIDEO_LOSS_MODES)
+    for batch, k in [(64, 24), (16, 6), (8, 3), (5, 2)]:  # ceil(batch * 3 / 8) with the default weights
+        assert model.video_windows(batch) == k
+        modes = np.stack([np.asarray(model.sample_modes(jax.random.PRNGKey(i), batch)) for i in range(400)])
+        assert not np.isin(modes[:, k:], video).any()  # past the leading windows: policy / inverse only
+        assert np.isin(modes[:, :k - 1], video).all()
+        share = np.bincount(modes.ravel(), minlength=5) / modes.size  # the boundary window keeps the rates
+        assert np.abs(share - [0.125, 0.125, 0.5, 0.125, 0.125]).max() < 0.02, (batch, share)
+    only = sva_lib.SVA(dataclasses.replace(model.cfg, mode_weights=(0, 0, 3, 1, 0)))
+    assert only.video_windows(8) == 0 and not np.isin(np.asarray(only.sample_modes(jax.random.PRNGKey(0), 8)), video).any()
+    every = sva_lib.SVA(dataclasses.replace(model.cfg, mode_weights=(1, 1, 0, 0, 2)))
+    assert every.video_windows(8) == 8 and np.isin(np.asarray(every.sample_modes(jax.random.PRNGKey(0), 8)), video).all()
+
+
+@functools.cache
+def _video_windows_grad(k: int | None):
+    s = sva_setup("channel")
+
+    def loss_fn(params, floats, key, mode):
+        return s.model.loss(params, dict(floats, has_actions=jnp.ones((BATCH,), bool)), key, mode, k)
+
+    return jit(jax.value_and_grad(loss_fn, has_aux=True))
+
+
+def test_sva_loss_on_the_leading_video_windows_equals_the_whole_batch_loss():
+    s = sva_setup("channel")
+    k = s.model.video_windows(BATCH)
+    assert 0 < k < BATCH
+    for seed in range(3):
+        mode = s.model.sample_modes(jax.random.PRNGKey(10 + seed), BATCH)
+        key = jax.random.PRNGKey(20 + seed)
+        (full, m_full), g_full = _video_windows_grad(None)(s.params, s.floats, key, mode)
+        (part, m_part), g_part = _video_windows_grad(k)(s.params, s.floats, key, mode)
+        assert float(part) == pytest.approx(float(full), rel=1e-5) and float(m_full["video_loss"]) > 0
+        for name in ("video_loss", "action_loss", "video_loss/full", "video_loss/video"):
+            assert float(m_part[name]) == pytest.approx(float(m_full[name]), rel=1e-5, abs=1e-7), name
+        diff = max(max_abs(a - b) for a, b in zip(jax.tree.leaves(g_full), jax.tree.leaves(g_part)))
+        assert diff < 1e-5 * max(max_abs(a) for a in jax.tree.leaves(g_full))
+    # Windows past the leading ones lose their video loss: a batch that breaks the promise scores otherwise.
+    video_everywhere = jnp.full((BATCH,), MODE_VIDEO, jnp.int32)
+    (full, _), _ = _video_windows_grad(None)(s.params, s.floats, key, video_everywhere)
+    (part, _), _ = _video_windows_grad(k)(s.params, s.floats, key, video_everywhere)
+    assert abs(float(part) - float(full)) > 1e-4 * abs(float(full))
+
+
 @pytest.mark.parametrize("mode", [MODE_DYNAMICS, MODE_POLICY, MODE_INVERSE, MODE_FULL])
 def test_sva_actionless_windows_get_video_loss_only(mode):
     s = sva_setup("channel")

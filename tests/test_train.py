@@ -566,3 +566,17 @@ def test_data_parallel_step_equals_single_device(data_dir, tmp_path):
             assert abs(r["loss"] - r["loss_one"]) < 1e-5 * max(1.0, abs(r["loss_one"])), (model, name, r)
             assert abs(r["grad_norm"] - r["grad_norm_one"]) < 1e-4 * r["grad_norm_one"], (model, name, r)
             assert r["max_param_diff"] < 0.1 * r["lr"], (model, name, r)
+
+
+def test_video_head_runs_on_every_window_only_where_a_batch_may_lack_actions(data_dir):
+    cfg = tiny_config(data_dir, "unused")  # one task used as video only
+    languages = ("a task",)
+    mixed = programs.build(cfg, "finetune", programs.data_files(cfg), languages, latent_scale=1.0)
+    assert mixed.setup.actionless_windows and any(s.actionless for s in mixed.sources)
+    robot = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, actionless_tasks=()))
+    files = programs.data_files(robot)
+    assert files.video == () and not any(hdf5.file_actionless(p) for p in files.robot)
+    assert not programs.build(robot, "finetune", files, languages, latent_scale=1.0).setup.actionless_windows
+    assert programs.build(robot, "finetune", files, languages, latent_scale=1.0,
+                          actionless_windows=True).setup.actionless_windows  # what benchmarks ask for
+    assert hdf5.file_actionless(os.path.join(data_dir, "missing.hdf5"))  # unreadable: assume the worst

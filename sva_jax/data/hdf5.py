@@ -463,6 +463,16 @@ def read_dataset(
     return dataset
 
 
+def file_actionless(path: str | os.PathLike) -> bool:
+    """The file's own ``actionless`` flag (read_dataset's default); True where it cannot be read."""
+    try:
+        with h5py.File(os.fspath(path), "r") as handle:
+            attrs = {**handle.attrs, **(handle["data"].attrs if "data" in handle else {})}
+    except (OSError, KeyError):
+        return True
+    return bool(attrs.get("actionless", False))
+
+
 def _read(file, handle, load_images, flip_vertical, actionless, camera) -> Dataset:
     if "data" not in handle or not isinstance(handle["data"], h5py.Group):
         raise DatasetError(f"{file}: missing group 'data' (not a LIBERO / robomimic file)")

@@ -129,15 +129,23 @@ def q_sample(cfg: DiffusionConfig, x0: Array, t: Array, noise: Array) -> Array:
     return _bcast(jnp.sqrt(abar), x0) * x0 + _bcast(jnp.sqrt(1.0 - abar), x0) * noise
 
 
-def epsilon_loss(denoise_fn: DenoiseFn, x0: Array, cond: Any, key: Array, cfg: DiffusionConfig) -> Array:
+def draw_noise(key: Array, shape: tuple[int, ...], cfg: DiffusionConfig) -> tuple[Array, Array]:
+    """A training step's draws for ``shape[0]`` examples: uniform timesteps (N,) int32 and noise ``shape``."""
+    k_t, k_noise = jax.random.split(key)
+    t = jax.random.randint(k_t, (shape[0],), 0, cfg.num_train_steps, dtype=jnp.int32)
+    return t, jax.random.normal(k_noise, shape, jnp.float32)
+
+
+def epsilon_loss(denoise_fn: DenoiseFn, x0: Array, cond: Any, key: Array, cfg: DiffusionConfig,
+                 draws: tuple[Array, Array] | None = None) -> Array:
     """Per-example epsilon MSE (B,), averaged over the non-batch axes.
 
-    Each example gets its own uniform timestep and noise; callers weight and
-    reduce the result (masked tokens, examples without actions).
+    Each example gets its own uniform timestep and noise (:func:`draw_noise` of ``key``, or ``draws``:
+    the leading rows of a larger batch's draws); callers weight and reduce the result (masked tokens,
+    examples without actions).
     """
-    k_t, k_noise = jax.random.split(key)
-    t = jax.random.randint(k_t, (x0.shape[0],), 0, cfg.num_train_steps, dtype=jnp.int32)
-    noise = jax.random.normal(k_noise, x0.shape, x0.dtype)
+    t, noise = draw_noise(key, x0.shape, cfg) if draws is None else draws
+    noise = noise.astype(x0.dtype)
     eps = denoise_fn(q_sample(cfg, x0, t, noise), t, cond)
     return jnp.mean(jnp.square(eps - noise).reshape(x0.shape[0], -1), axis=-1)
 

@@ -41,6 +41,7 @@ class Setup:
     stage: str = "finetune"  # the stage being trained ("finetune" for a trained policy)
     latent_scale: float | None = None  # families in the VAE's latent space: what the vae stage measured
     cached: tuple[str, ...] = ()  # model inputs that arrive as cached VAE posterior moments (sva_jax.data.latents)
+    actionless_windows: bool = True  # whether the stage's batches may hold windows without actions (video data)
 
 
 def _no_check(cfg: Any) -> None:
@@ -154,8 +155,12 @@ def _sva_loss(s: Setup, params: Any, frozen: Any, batch: dict, key: Array) -> tu
     latents = sva_lib.encode_window_images(frozen["vae"], s.cfg.vae, s.latent_scale, batch, k_enc, s.cached)
     model = sva_lib.SVA(s.model)
     b = batch["history"].shape[0]
-    mode = sva_lib.MODE_VIDEO if s.stage == "pretrain" else model.sample_modes(k_mode, b)
-    return model.loss(params, latents, k_loss, mode)
+    if s.stage == "pretrain":
+        return model.loss(params, latents, k_loss, sva_lib.MODE_VIDEO)
+    # The video head only where sample_modes can put a video mode, unless a window without actions
+    # (trained in video mode wherever it lands) may be in the batch.
+    video_windows = None if s.actionless_windows else model.video_windows(b)
+    return model.loss(params, latents, k_loss, model.sample_modes(k_mode, b), video_windows)
 
 
 def _sva_obs(s: Setup, frozen: Any, history: Array, trace: Array | None, lang: Array | None):

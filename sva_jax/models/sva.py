@@ -82,6 +82,7 @@ Array = Any
 TRACE_MODES = ("channel", "sequence", "none")
 MODES = ("video", "dynamics", "policy", "inverse", "full")
 MODE_VIDEO, MODE_DYNAMICS, MODE_POLICY, MODE_INVERSE, MODE_FULL = range(len(MODES))
+VIDEO_LOSS_MODES = (MODE_VIDEO, MODE_DYNAMICS, MODE_FULL)  # the modes that train the video head
 
 
 @dataclasses.dataclass(frozen=True)
@@ -380,10 +381,36 @@ class SVA:
         hi = (c.mask_ratio_max - c.mask_ratio_loc) / c.mask_ratio_scale
         return c.mask_ratio_loc + c.mask_ratio_scale * jax.random.truncated_normal(key, lo, hi)
 
+    def video_windows(self, batch: int) -> int:
+        """How many leading windows of a :meth:`sample_modes` batch can be in a mode with video loss."""
+        w = np.asarray(self.cfg.mode_weights, np.float64)
+        return int(math.ceil(batch * w[list(VIDEO_LOSS_MODES)].sum() / w.sum() - 1e-9))
+
     def sample_modes(self, key: Array, batch: int) -> Array:
-        """(batch,) int32 training modes, one per window, drawn with ``cfg.mode_weights``."""
-        w = jnp.asarray(self.cfg.mode_weights, jnp.float32)
-        return jax.random.choice(key, len(MODES), (batch,), p=w / jnp.sum(w)).astype(jnp.int32)
+        """(batch,) int32 training modes with ``cfg.mode_weights``, stratified by whether they train video.
+
+        The first :meth:`video_windows` windows draw from the modes with video loss (video, dynamics, full),
+        the rest from those without (policy, inverse), each by its weight; the one window on the boundary,
+        where ``batch * P(video loss)`` is fractional, joins the first group with that fraction's
+        probability. The loader's windows come in random order, so every window's mode has the configured
+        distribution, and the loss knows which windows can carry video loss without looking
+        (:meth:`loss`'s ``video_windows``).
+        """
+        w = np.asarray(self.cfg.mode_weights, np.float64)
+        has_video = np.isin(np.arange(len(MODES)), VIDEO_LOSS_MODES)
+        k = self.video_windows(batch)
+        boundary = batch * w[has_video].sum() / w.sum() - (k - 1)  # P(window k - 1 trains video)
+        k_in, k_out, k_edge = jax.random.split(key, 3)
+
+        def draw(key, group):
+            g = np.where(group, w, 0.0)
+            if g.sum() == 0:  # a group nothing is drawn from (k is 0 or batch)
+                return jnp.zeros((batch,), jnp.int32)
+            return jax.random.choice(key, len(MODES), (batch,), p=jnp.asarray(g / g.sum())).astype(jnp.int32)
+
+        row = jnp.arange(batch)
+        first = (row < k - 1) | ((row == k - 1) & jax.random.bernoulli(k_edge, boundary))
+        return jnp.where(first, draw(k_in, has_video), draw(k_out, ~has_video))
 
     def random_future_mask(self, key: Array, batch: int) -> Array:
         """(B, N) bool: ceil(ratio * N) spatial tokens hidden, a random token order per sample."""
@@ -393,8 +420,17 @@ class SVA:
         rank = jnp.argsort(jnp.argsort(jax.random.uniform(k_order, (batch, n)), axis=-1), axis=-1)
         return rank < num_masked
 
-    def loss(self, params: Any, batch: dict[str, Array], key: Array, mode: Array) -> tuple[Array, dict[str, Array]]:
-        """Training loss of one batch in ``mode`` (see module docstring) and its parts."""
+    def loss(self, params: Any, batch: dict[str, Array], key: Array, mode: Array,
+             video_windows: int | None = None) -> tuple[Array, dict[str, Array]]:
+        """Training loss of one batch in ``mode`` (see module docstring) and its parts.
+
+        ``video_windows``: the video head runs on the first this many windows only (None: all of them).
+        The caller promises that the others carry no video loss: modes from :meth:`sample_modes` (its
+        first :meth:`video_windows` are the only ones that can be in a video mode) and actions in every
+        window (one without is trained in video mode). The loss is then the same, its noise and timesteps
+        drawn as for the whole batch, and the head's cost, most of a finetune step's FLOPs, falls by the
+        share of windows in policy and inverse mode.
+        """
         c = self.cfg
         history, future = batch["history"], batch["future"]
         trace, lang = batch.get("trace"), batch.get("lang")
@@ -433,15 +469,17 @@ class SVA:
         )
 
         mul = c.diffusion_batch_mul
-        video_mode = (mode == MODE_VIDEO) | (mode == MODE_DYNAMICS) | (mode == MODE_FULL)
+        nv = b if video_windows is None else video_windows
+        video_mode = jnp.isin(mode, jnp.asarray(VIDEO_LOSS_MODES))
         video_w = (video_mode[:, None, None] & future_mask[:, None, :]).astype(jnp.float32)
-        video_w = jnp.broadcast_to(video_w, (b, c.n_future, c.n_tokens)).reshape(-1)
-        x0 = future.reshape(-1, c.latent_channels)
-        zt = z.reshape(-1, z.shape[-1])
+        video_w = jnp.broadcast_to(video_w, (b, c.n_future, c.n_tokens))[:nv].reshape(-1)
+        rows = nv * c.n_future * c.n_tokens * mul  # the head's inputs of the first nv windows
+        x0 = jnp.repeat(future[:nv].reshape(-1, c.latent_channels), mul, axis=0)
+        zt = jnp.repeat(z[:nv].reshape(-1, z.shape[-1]), mul, axis=0)
+        t, noise = diffusion.draw_noise(k_video, (b * c.n_future * c.n_tokens * mul, c.latent_channels), c.diffusion)
         video_eps = lambda x, t, cond: self.net.apply(params, x, t, cond, method=SVANet.video_eps)  # noqa: E731
-        per_token = diffusion.epsilon_loss(
-            video_eps, jnp.repeat(x0, mul, axis=0), jnp.repeat(zt, mul, axis=0), k_video, c.diffusion
-        )
+        per_token = (diffusion.epsilon_loss(video_eps, x0, zt, k_video, c.diffusion, draws=(t[:rows], noise[:rows]))
+                     if rows else jnp.zeros((0,), jnp.float32))  # no window in a video mode: no video head
         video_loss = _weighted_mean(per_token, jnp.repeat(video_w, mul))
 
         action_mode = (mode == MODE_POLICY) | (mode == MODE_INVERSE) | (mode == MODE_FULL)
@@ -466,8 +504,8 @@ class SVA:
         }
         # The same losses split by mode (0 when no window of the batch is in that mode).
         per_window = lambda w, n: jnp.repeat(jnp.repeat(w, n), mul)  # noqa: E731  (B,) -> the loss's layout
-        for m in (MODE_VIDEO, MODE_DYNAMICS, MODE_FULL):
-            w = per_window(mode == m, c.n_future * c.n_tokens) * jnp.repeat(video_w, mul)
+        for m in VIDEO_LOSS_MODES:
+            w = per_window(mode[:nv] == m, c.n_future * c.n_tokens) * jnp.repeat(video_w, mul)
             metrics[f"video_loss/{MODES[m]}"] = _weighted_mean(per_token, w)
         for m in (MODE_POLICY, MODE_INVERSE, MODE_FULL):
             metrics[f"action_loss/{MODES[m]}"] = _weighted_mean(per_action, per_window(mode == m, c.action_chunk))

@@ -12,6 +12,7 @@ attention softmax left out, loops multiplied by their trip count.
 from __future__ import annotations
 
 import math
+import re
 from typing import Any, Callable
 
 import jax
@@ -63,17 +64,53 @@ def _sub_jaxprs(eqn):
     return subs
 
 
-def jaxpr_flops(jaxpr) -> int:
-    total = 0
+def _matmul_eqns(jaxpr, scope: str = "", mult: int = 1):
+    """(FLOPs, name stack) of every matmul and convolution of ``jaxpr``, loops multiplied by their trips."""
     for eqn in jaxpr.eqns:
         name = eqn.primitive.name
+        stack = "/".join(filter(None, (scope, str(eqn.source_info.name_stack))))
         if name == "dot_general":
-            total += _dot_flops(eqn)
+            yield mult * _dot_flops(eqn), stack
         elif name == "conv_general_dilated":
-            total += _conv_flops(eqn)
+            yield mult * _conv_flops(eqn), stack
         else:
-            total += sum(mult * jaxpr_flops(sub) for sub, mult in _sub_jaxprs(eqn))
-    return total
+            for sub, m in _sub_jaxprs(eqn):
+                yield from _matmul_eqns(sub, stack, mult * m)
+
+
+def jaxpr_flops(jaxpr) -> int:
+    return sum(f for f, _ in _matmul_eqns(jaxpr))
+
+
+_TRANSFORM = re.compile(r"^(\w+)\((.*)\)$")  # jvp(SVANet), transpose(jvp(SVANet)), ...
+
+
+def scope_of(name_stack: str, depth: int) -> tuple[str, bool]:
+    """A name stack -> (its first ``depth`` module names, whether it is in a backward pass).
+
+    Flax modules name the stack (``transpose(jvp(SVANet))/encoder_0/attn/qkv``); autodiff wraps names
+    in ``jvp(...)`` and ``transpose(...)``, which are removed, a ``transpose`` marking the backward pass.
+    """
+    names, backward = [], False
+    for part in name_stack.split("/"):
+        while (m := _TRANSFORM.match(part)):
+            backward |= m.group(1) == "transpose"
+            part = m.group(2)
+        if part:
+            names.append(part)
+    return "/".join(names[:depth]) or "(top level)", backward
+
+
+def flops_by_scope(fn: Callable, *args, depth: int = 2, **kwargs) -> dict[str, dict[str, int]]:
+    """Matmul + convolution FLOPs of one call of ``fn`` by module scope (first ``depth`` names) and pass:
+    ``{scope: {"forward": F, "backward": B}}``, largest first. The totals add up to :func:`count_flops`."""
+    closed = jax.make_jaxpr(fn)(*args, **kwargs)
+    out: dict[str, dict[str, int]] = {}
+    for flops, stack in _matmul_eqns(closed.jaxpr):
+        scope, backward = scope_of(stack, depth)
+        row = out.setdefault(scope, {"forward": 0, "backward": 0})
+        row["backward" if backward else "forward"] += flops
+    return dict(sorted(out.items(), key=lambda kv: -sum(kv[1].values())))
 
 
 def count_flops(fn: Callable, *args, **kwargs) -> int:
@@ -82,4 +119,4 @@ def count_flops(fn: Callable, *args, **kwargs) -> int:
     return jaxpr_flops(closed.jaxpr)
 
 
-__all__ = ["count_flops", "jaxpr_flops"]
+__all__ = ["count_flops", "flops_by_scope", "jaxpr_flops", "scope_of"]

@@ -28,6 +28,7 @@ import numpy as np
 
 from sva_jax.config import TrainConfig
 from sva_jax.data import generate as generate_lib
+from sva_jax.data import hdf5
 from sva_jax.data import windows
 from sva_jax.data.loader import Source
 from sva_jax.models import families
@@ -154,8 +155,11 @@ def _vae_program(cfg: TrainConfig, files: DataFiles) -> Program:
 
 
 def build(cfg: TrainConfig, stage: str, files: DataFiles, languages: tuple[str, ...],
-          latent_scale: float | None = None) -> Program:
-    """The program of ``stage``. ``latent_scale``: what the vae stage measured (families on VAE latents)."""
+          latent_scale: float | None = None, actionless_windows: bool | None = None) -> Program:
+    """The program of ``stage``. ``latent_scale``: what the vae stage measured (families on VAE latents).
+    ``actionless_windows``: whether a batch may hold windows without actions (Setup.actionless_windows);
+    None: whether a source is video only or its file says so. True costs SVA / UVA the video head on
+    every window (benchmarks pass it for the step as it was before sample_modes' layout)."""
     family = cfg.family
     if stage not in family.stages:
         raise ValueError(f"model {cfg.model!r} has no stage {stage!r}")
@@ -167,6 +171,10 @@ def build(cfg: TrainConfig, stage: str, files: DataFiles, languages: tuple[str, 
         sources = _sources(files.all, True)
     else:
         sources = _sources(files.robot, None) + (_sources(files.video, True) if family.trains_on_video else ())
+    if actionless_windows is None:
+        actionless_windows = any(src.actionless or (src.actionless is None and hdf5.file_actionless(src.path))
+                                 for src in sources)
+    s = dataclasses.replace(s, actionless_windows=actionless_windows)
     return Program(
         stage, init=functools.partial(family.init, s), loss=functools.partial(family.loss, s),
         model_inputs=lambda batch: family.inputs(s, batch, text), sources=sources,
