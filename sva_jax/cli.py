@@ -10,16 +10,20 @@ from typing import Any, Iterator, NoReturn, Sequence
 
 
 def tyro_error(text: str) -> str:
-    """tyro's boxed error message as one line: its first section, and the first suggestion if it makes one."""
+    """tyro's boxed error message as one line: its first section, and the first suggestion if it makes one.
+    The box is drawn with its title in the top border, or, where the stream is not a terminal (captured
+    output), as a title line and dashed rules."""
     sections: list[list[str]] = [[]]
     for line in text.splitlines():
         inner = re.sub(r"^[\s│┃]+|[\s│┃]+$", "", line)
         if line.lstrip().startswith(("╭", "╰", "┏", "┗")) or not inner:
             continue
-        if set(inner) <= set("─━"):
+        if set(inner) <= set("─━-"):
             sections.append([])
         else:
             sections[-1].append(inner)
+    if not text.lstrip().startswith(("╭", "┏")) and len(sections) > 1 and len(sections[0]) == 1:
+        sections = sections[1:]  # the title line ("Value error") above the first rule
     sections = [s for s in sections if s and not s[0].lower().startswith(("for full helptext", "argument helptext"))]
     if not sections:
         return "bad arguments (see --help)"

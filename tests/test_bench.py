@@ -26,6 +26,7 @@ def test_sim_bench_measures_each_chosen_scene_into_the_json(tmp_path):
     (["sim", "--suite", "libero90", "--scenes", "NOPE"], "--scenes: ['NOPE'] not in suite 'libero90'"),
     (["sim", "--suite", "nope"], "--suite: unknown suite 'nope'"),
     (["nope"], "usage: python -m sva_jax.bench"),
+    (["models", "--profile-steps", "-1"], "Error parsing ModelBench: --profile-steps must be >= 0"),
 ])
 def test_bench_refuses_bad_flags_in_one_line_before_compiling(argv, names, tmp_path, capsys):
     assert exit_code(bench.main, argv + ["--out", str(tmp_path / "x.json")] if argv[0] == "sim" else argv) == 2
