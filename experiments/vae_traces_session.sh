@@ -32,8 +32,8 @@ vae_run() {  # NAME, then sva_jax.train flags of its own
     "${resume[@]}" $TRAIN_FLAGS "$@" >>"$ROOT/logs/train-$name.log" 2>&1
 }
 # One after another: three side by side on one H100 had not logged a step 7 minutes after the data (each
-# still compiling, its autotuner timing kernels on a GPU the other two kept busy); the two later ones load
-# the first's compiled program from JAX's persistent cache where their shapes match.
+# still compiling, its autotuner timing kernels on a GPU the other two kept busy); the two later ones may load
+# the first's compiled program from JAX's persistent cache where their shapes match (not measured).
 runs=(frames800 trace800 trace1600)
 status=0
 vae_run frames800 --vae-stage.steps "$STEPS" && echo "$(stamp) vae frames800: done" || status=1

@@ -463,28 +463,37 @@ def read_dataset(
     return dataset
 
 
+def _file_attrs(handle: h5py.File) -> dict:
+    """The file's attributes and its ``data`` group's (the group's win), as read_dataset sees them."""
+    return {**handle.attrs, **(handle["data"].attrs if "data" in handle else {})}
+
+
+def _own_actionless(attrs: Mapping[str, Any]) -> bool:
+    """The file's own ``actionless`` flag (absent: False)."""
+    return bool(attrs.get("actionless", False))
+
+
 def file_actionless(path: str | os.PathLike) -> bool:
     """The file's own ``actionless`` flag (read_dataset's default); True where it cannot be read."""
     try:
         with h5py.File(os.fspath(path), "r") as handle:
-            attrs = {**handle.attrs, **(handle["data"].attrs if "data" in handle else {})}
+            return _own_actionless(_file_attrs(handle))
     except (OSError, KeyError):
         return True
-    return bool(attrs.get("actionless", False))
 
 
 def _read(file, handle, load_images, flip_vertical, actionless, camera) -> Dataset:
     if "data" not in handle or not isinstance(handle["data"], h5py.Group):
         raise DatasetError(f"{file}: missing group 'data' (not a LIBERO / robomimic file)")
     data = handle["data"]
-    attrs = {**handle.attrs, **data.attrs}
+    attrs = _file_attrs(handle)
     if "sva_format" in attrs and not attrs.get("sva_complete", False):
         raise DatasetError(f"{file}: incomplete write (no sva_complete marker); delete it and write it again")
     names = sorted((k for k in data.keys() if isinstance(data[k], h5py.Group)), key=_demo_sort_key)
     if not names:
         raise DatasetError(f"{file}: data has no demo groups")
 
-    is_actionless = bool(attrs.get("actionless", False)) if actionless is None else bool(actionless)
+    is_actionless = _own_actionless(attrs) if actionless is None else bool(actionless)
     flip = (attrs.get("image_origin") is None) if flip_vertical is None else bool(flip_vertical)
     language, task_name = _language(file, attrs)
 

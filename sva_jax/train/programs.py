@@ -121,13 +121,13 @@ def _sources(paths: tuple[str, ...], actionless: bool | None) -> tuple[Source, .
     return tuple(Source(p, actionless=True if actionless else None) for p in paths)
 
 
-def setup(cfg: TrainConfig, stage: str, latent_scale: float | None) -> families.Setup:
+def setup(cfg: TrainConfig, stage: str, latent_scale: float | None, actionless_windows: bool = True) -> families.Setup:
     """The family's view of ``stage`` of this run (latent cache: training inputs of latent families only)."""
     on_latents = "vae" in cfg.family.frozen_stages
     cached = ("history", "future") if on_latents and cfg.latent_cache and stage != "vae" else ()
     if on_latents and latent_scale is None:
         raise ValueError(f"model {cfg.model!r} trains on VAE latents: the vae stage's latent scale is needed")
-    return families.Setup(cfg, cfg.model_config(), stage, latent_scale, cached)
+    return families.Setup(cfg, cfg.model_config(), stage, latent_scale, cached, actionless_windows)
 
 
 def vae_trace_count(vcfg: vae_lib.VAEConfig, batch_size: int) -> int:
@@ -165,8 +165,6 @@ def build(cfg: TrainConfig, stage: str, files: DataFiles, languages: tuple[str, 
         raise ValueError(f"model {cfg.model!r} has no stage {stage!r}")
     if stage == "vae":
         return _vae_program(cfg, files)
-    s = setup(cfg, stage, latent_scale)
-    text = text_table(cfg, languages)
     if stage == "pretrain":
         sources = _sources(files.all, True)
     else:
@@ -174,7 +172,8 @@ def build(cfg: TrainConfig, stage: str, files: DataFiles, languages: tuple[str, 
     if actionless_windows is None:
         actionless_windows = any(src.actionless or (src.actionless is None and hdf5.file_actionless(src.path))
                                  for src in sources)
-    s = dataclasses.replace(s, actionless_windows=actionless_windows)
+    s = setup(cfg, stage, latent_scale, actionless_windows)
+    text = text_table(cfg, languages)
     return Program(
         stage, init=functools.partial(family.init, s), loss=functools.partial(family.loss, s),
         model_inputs=lambda batch: family.inputs(s, batch, text), sources=sources,
