@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m sva_jax.bench {sim,models,vae} [options] [--out results.json]``.
+"""Benchmarks: ``python -m sva_jax.bench {sim,models,vae,loader} [options] [--out results.json]``.
 
 ``sim`` measures, on whatever JAX backend is active, for each scene of a suite (one MuJoCo model each;
 ``--scenes`` picks some):
@@ -16,6 +16,10 @@
     other fusions / copies), next to the step's wall time (the rest is the device waiting).
 ``vae`` trains the preset's VAE stage for a wall-clock budget on the preset's dataset (generated
 first if missing) and reports held-out reconstruction PSNR.
+``loader`` measures a stage's training input on the preset's dataset, for one model (default DP-Tr's
+finetune): the host's time per batch on one thread, the copy of its model inputs to the device, their
+bytes, and batches/s with the loader's threads; with ``--before`` (default) also the loader as it was
+(float images made on the host, every window frame read). SVA / UVA read a stand-in latent cache.
 Numbers are printed and written as JSON.
 """
 
@@ -432,7 +436,90 @@ def bench_vae(b: VAEBench) -> dict:
     return results
 
 
-BENCHES = {"sim": (SimBench, bench_sim), "models": (ModelBench, bench_models), "vae": (VAEBench, bench_vae)}
+@dataclasses.dataclass(frozen=True)
+class LoaderBench:
+    preset: str = "gpu"
+    model: Literal["sva", "uva", "dp", "dp_tr"] = "dp_tr"
+    stage: Literal["vae", "pretrain", "finetune"] = "finetune"
+    data_dir: str | None = None  # default: the preset's (generated first if missing)
+    batches: int = 30  # timed batches of each measurement, after the warm-up ones
+    warmup: int = 4
+    workers: tuple[int, ...] = ()  # loader threads to measure with (default: the preset's data.num_workers)
+    before: bool = True  # also the loader as it was: float images made on the host, every window frame read
+    seed: int = 0
+    out: str | None = None
+
+    def __post_init__(self):
+        if self.batches < 1 or self.warmup < 0 or any(w < 1 for w in self.workers):
+            raise ValueError("--batches must be >= 1, --warmup >= 0 and every --workers >= 1")
+
+
+def _latent_tables(cfg, program) -> list[dict]:
+    """Stand-in latent caches (zeros of the VAE's moment shape for every frame): the loader's work on a
+    latent cache is indexing it, whatever the values."""
+    from sva_jax.data import hdf5
+
+    shape = (cfg.vae.latent_size, cfg.vae.latent_size, 2 * cfg.vae.latent_channels)
+    tables = []
+    for src in program.sources:
+        with hdf5.read_dataset(src.path) as d:
+            tables.append({name: np.zeros((demo.num_samples,) + shape, np.float32) for name, demo in d.demos.items()})
+    return tables
+
+
+def bench_loader(b: LoaderBench) -> dict:
+    from sva_jax import config as config_lib
+    from sva_jax.data import loader as loader_lib
+    from sva_jax.data import windows
+    from sva_jax.train import programs, trainer
+
+    cfg = config_lib.preset(b.preset, model=b.model)
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=b.data_dir or cfg.data.data_dir))
+    trainer.ensure_dataset(cfg)
+    files = programs.data_files(cfg)
+    datasets = trainer.open_datasets(files, cfg.data.after_success)
+    try:
+        languages = tuple(sorted({d.info.language for d in datasets}))
+        stats = windows.ActionStats.from_datasets(datasets, split="train")
+    finally:
+        for d in datasets:
+            d.close()
+    program = programs.build(cfg, b.stage, files, languages, latent_scale=1.0)
+    tables = _latent_tables(cfg, program) if program.cached_latents else None
+    rows, device = program.windows_per_batch, jax.devices()[0]
+    variants = {"now": {}}
+    if b.before:
+        variants["before"] = {"float_images": True, "frames_read": None}
+    results = {"device": str(device.device_kind), "host_cores": os.cpu_count(), "preset": b.preset,
+               "model": b.model, "stage": b.stage, "batch_size": rows, "image_size": cfg.data.image_size,
+               "latent_cache": tables is not None, "frames_read": program.frames_read, "variants": {}}
+    for name, over in variants.items():
+        row: dict = {}
+        with trainer.stage_loader(cfg, program, stats, rows, b.seed, tables, num_workers=1, prefetch=0,
+                                  **over) as loader:
+            for _ in range(b.warmup):
+                next(loader)
+            t, host, put = time.perf_counter(), 0.0, 0.0
+            for _ in range(b.batches):
+                t0 = time.perf_counter()
+                inputs = program.model_inputs(next(loader))
+                t1 = time.perf_counter()
+                jax.block_until_ready(jax.device_put(inputs, device))
+                host, put = host + t1 - t0, put + time.perf_counter() - t1
+            row["host_ms_per_batch"] = 1000 * host / b.batches  # one thread: the host work of a batch
+            row["to_device_ms_per_batch"] = 1000 * put / b.batches
+            row["bytes_per_batch"] = int(sum(np.asarray(v).nbytes for v in inputs.values()))
+        for w in b.workers or (cfg.data.num_workers,):
+            with trainer.stage_loader(cfg, program, stats, rows, b.seed, tables, num_workers=w, **over) as loader:
+                row[f"batches_per_s_{w}_workers"] = loader_lib.measure_throughput(loader, b.batches, b.warmup)[
+                    "batches_per_s"]
+        results["variants"][name] = row
+        print(f"{name}: " + ", ".join(f"{k} {v:.4g}" for k, v in row.items()), flush=True)
+    return results
+
+
+BENCHES = {"sim": (SimBench, bench_sim), "models": (ModelBench, bench_models), "vae": (VAEBench, bench_vae),
+           "loader": (LoaderBench, bench_loader)}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -234,3 +234,18 @@ def test_evaluator_loads_the_generators_render_program_from_the_persistent_cache
     log = compile_in_a_new_process("evaluator")
     assert "Persistent compilation cache hit for 'jit_render_frames'" in log
     assert len(renders()) == 1  # loaded, not compiled into a second entry
+
+
+def test_replacement_rounds_keep_the_first_rounds_rollout_shape():
+    # The recipe's case: 300 worlds in calls of 256, then 3 replacements run padded to 256, not as a 3-world
+    # rollout (a second compile).
+    shape, first = generate.world_chunks(list(range(300)), 256, None)
+    assert shape == 256 and [len(p) for _, p in first] == [256, 256] and [len(i) for i, _ in first] == [256, 44]
+    assert first[1][1][44:] == [299] * 212  # padding repeats the last world; its episodes are never kept
+    shape, retry = generate.world_chunks([7, 8, 9], 256, shape)
+    assert shape == 256 and len(retry) == 1 and retry[0][0] == [7, 8, 9] and len(retry[0][1]) == 256
+    # A first round smaller than the batch sets the shape; a larger replacement round is cut to it.
+    shape, small = generate.world_chunks(list(range(12)), 256, None)
+    assert shape == 12 and [len(p) for _, p in small] == [12]
+    _, more = generate.world_chunks(list(range(18)), 256, shape)
+    assert [len(i) for i, _ in more] == [12, 6] and all(len(p) == 12 for _, p in more)

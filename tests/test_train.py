@@ -16,8 +16,9 @@ import numpy as np
 import pytest
 from conftest import exit_code
 
+from sva_jax import bench
 from sva_jax import config as config_lib
-from sva_jax.data import hdf5
+from sva_jax.data import hdf5, loader
 from sva_jax.logging import read_mcap, read_scalars
 from sva_jax.models import families
 from sva_jax.suite import get_suite
@@ -83,6 +84,11 @@ def test_all_stages_run_and_record(full_run):
         done = checkpoint.stage_done(run_dir, stage)
         assert done is not None and done["step"] == cfg.stage_config(stage).steps
     assert results["vae"]["latent_scale"] > 0
+    for stage in ("vae", "pretrain", "finetune"):  # where each stage's time went, and the step loop's waits
+        wall, waits = results[stage]["wall_s"], results[stage]["wait_s"]
+        assert set(wall) == {"prepare", "restore", "compile", "steps", "finish"} and min(wall.values()) >= 0
+        assert set(waits) == {"input", "device"} and sum(waits.values()) <= wall["steps"]
+        assert 0 <= results[stage]["train"]["input_wait_frac"] <= 1
     finetune = results["finetune"]["metrics"]
     assert np.isfinite(finetune["valid_action_mse"]) and np.isfinite(finetune["valid_joint_action_mse"])
     assert "valid_action_mse" not in results["pretrain"]["metrics"]  # video only: no actions to score
@@ -387,6 +393,7 @@ def test_nan_loss_stops_with_last_good_checkpoint(data_dir, tmp_path, monkeypatc
         def inputs(batch):
             out = program.model_inputs(batch)
             calls["n"] += 1
+            out["frames"] = loader.images_to_float(out["frames"])  # the loader's uint8 cannot hold a NaN
             if calls["n"] > 4:  # batch of step 5 onwards
                 out["frames"] = np.full_like(out["frames"], np.nan)
             return out
@@ -502,7 +509,6 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent(
     import jax, jax.numpy as jnp, numpy as np
     sys.path.insert(0, {tests!r})
     from test_train import tiny_config
-    from sva_jax.data.loader import Loader
     from sva_jax.models import vae
     from sva_jax.train import optim, programs, sharding, trainer
 
@@ -515,9 +521,9 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent(
         stats, languages = trainer.dataset_facts(cfg, files, trainer.open_datasets(files), {tmp!r})
         program = programs.build(cfg, "finetune", files, languages, latent_scale=1.0)
         frozen = {{"vae": vae.init(jax.random.PRNGKey(1), cfg.vae)}}
-        with Loader(program.sources, programs.window_spec(cfg), batch_size=4, seed=0, action_stats=stats,
-                    prefetch=0) as loader:
+        with trainer.stage_loader(cfg, program, stats, 4, 0, prefetch=0) as loader:  # uint8 images, as trained
             batch = program.model_inputs(loader.batch_at({{"epoch": 0, "position": 0}}))
+            assert batch["history"].dtype == np.uint8
         sc = cfg.finetune
         tx, lr = optim.optimizer(sc, cfg.optim), optim.schedule(sc, cfg.optim)
         step = trainer.make_train_step(program.loss, tx, lr, cfg.optim, jax.random.PRNGKey(3))
@@ -580,3 +586,28 @@ def test_video_head_runs_on_every_window_only_where_a_batch_may_lack_actions(dat
     assert programs.build(robot, "finetune", files, languages, latent_scale=1.0,
                           actionless_windows=True).setup.actionless_windows  # what benchmarks ask for
     assert hdf5.file_actionless(os.path.join(data_dir, "missing.hdf5"))  # unreadable: assume the worst
+    # What the loader reads: every frame for SVA, the observation frames alone for DP-Tr.
+    assert mixed.frames_read is None
+    dp = programs.build(dataclasses.replace(robot, model="dp_tr"), "finetune", files, languages)
+    assert dp.frames_read == (robot.dp.n_obs_steps, 0)
+
+
+def test_loader_bench_measures_the_stage_loader_now_and_as_before(data_dir, tmp_path, capsys):
+    out = tmp_path / "loader.json"
+    argv = ["loader", "--preset", "tiny", "--data-dir", data_dir, "--batches", "3", "--warmup", "1",
+            "--workers", "1", "2", "--out", str(out)]
+    bench.main(argv)
+    doc = json.loads(out.read_text())
+    assert doc["model"] == "dp_tr" and doc["frames_read"] == [2, 0] and not doc["latent_cache"]
+    now, before = doc["variants"]["now"], doc["variants"]["before"]
+    # Now: uint8 images, the two observation frames alone; before: float32 images, so four times the bytes.
+    assert now["bytes_per_batch"] * 3 < before["bytes_per_batch"]
+    assert all(row[f"batches_per_s_{w}_workers"] > 0 and row["host_ms_per_batch"] > 0
+               for row in (now, before) for w in (1, 2))
+    bench.main(["loader", "--preset", "tiny", "--model", "sva", "--data-dir", data_dir, "--batches", "2",
+                "--warmup", "0", "--no-before", "--out", str(out)])
+    doc = json.loads(out.read_text())
+    assert doc["latent_cache"] and doc["frames_read"] is None and list(doc["variants"]) == ["now"]
+    capsys.readouterr()
+    assert exit_code(bench.main, ["loader", "--workers", "0"]) == 2
+    assert capsys.readouterr().err.strip().startswith("error: Error parsing LoaderBench: --batches must be")

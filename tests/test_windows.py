@@ -166,6 +166,31 @@ def test_loader_batches_have_fixed_shapes_and_float_images(robot):
         loader.Loader([loader.Source(path, split="valid")], spec=windows.WindowSpec(pad_end=False, chunk=90))
 
 
+def test_loader_reads_only_the_frames_asked_for_and_the_step_converts_uint8(robot):
+    path, _ = robot
+    with loader.Loader([loader.Source(path)], batch_size=5, seed=0, float_images=False) as it:
+        full = next(it)
+    with loader.Loader([loader.Source(path)], batch_size=5, seed=0, float_images=False, frames_read=(2, 1)) as it:
+        part = next(it)
+    # The same windows (anchor, trace, actions); only the last 2 history and the first future frame.
+    np.testing.assert_array_equal(part["history"], full["history"][:, -2:])
+    np.testing.assert_array_equal(part["history_mask"], full["history_mask"][:, -2:])
+    np.testing.assert_array_equal(part["future"], full["future"][:, :1])
+    np.testing.assert_array_equal(part["future_mask"], full["future_mask"][:, :1])
+    for key in ("trace", "actions", "action_mask", "t", "trace_span"):
+        np.testing.assert_array_equal(part[key], full[key])
+    with loader.Loader([loader.Source(path)], batch_size=5, seed=0, float_images=False, frames_read=(1, 0)) as it:
+        assert next(it)["future"].shape == (5, 0, 32, 32, 3)
+    with loader.Loader([loader.Source(path)], batch_size=5, seed=0, prefetch=0, frames_read=(0, 1)) as it:
+        with pytest.raises(ValueError, match="frames_read=\\(0, 1\\)"):
+            next(it)
+    # The train step's conversion: every uint8 array as images_to_float, the rest untouched.
+    floats = loader.batch_images_to_float(full)
+    np.testing.assert_array_equal(floats["trace"], loader.images_to_float(full["trace"]))
+    assert floats["history"].dtype == np.float32 and floats["actions"] is full["actions"]
+    assert floats["has_actions"].dtype == bool
+
+
 def _same(a, b):
     return all(np.array_equal(a[k], b[k]) for k in a)
 

@@ -217,6 +217,16 @@ def demo_env(scene_tasks: Sequence[Task], cfg: GenerateConfig) -> env_lib.Tablet
                                                               embodiment=cfg.embodiment, render_device=cfg.render_device))
 
 
+def world_chunks(worlds: list[int], batch: int, shape: int | None) -> tuple[int, list[tuple[list[int], list[int]]]]:
+    """A round's worlds as rollout calls ``(ids, ids padded)`` of one shape: ``shape`` worlds, or for the
+    first round (``shape`` None) ``batch``, or all its worlds if fewer. The last call is padded with copies
+    of its last world (whose episodes are not kept). A replacement round of a few worlds then runs the
+    compiled rollout, padded, instead of compiling a rollout of its own shape."""
+    size = shape or min(batch, len(worlds))
+    chunks = [worlds[lo : lo + size] for lo in range(0, len(worlds), size)]
+    return size, [(ids, ids + [ids[-1]] * (size - len(ids))) for ids in chunks]
+
+
 def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> dict:
     """Write the suite's datasets; returns counts (kept / failed per task) and throughput.
 
@@ -268,16 +278,15 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
         if not robot:  # other initial states than the robot's demos of the same seed
             key = jax.random.fold_in(key, zlib.crc32(cfg.embodiment.encode()) % (2**31))
         bar = tqdm(total=cfg.demos * len(todo), desc=f"{scene_name} demos", unit="demo", file=sys.stderr)
+        shape = None  # worlds per rollout call: the first round's, kept by the replacement rounds
         for attempt in range(1 + cfg.max_attempts):
             need = [(t.name, cfg.demos - len(kept[t.name])) for t in todo if len(kept[t.name]) < cfg.demos]
             if not need:
                 break
             # Ask for a few extra episodes after a round with failures.
             worlds = [env.task_index(n) for n, c in need for _ in range(c if attempt == 0 else c + 2)]
-            for lo in range(0, len(worlds), cfg.batch):
-                ids = worlds[lo : lo + cfg.batch]
-                pad = cfg.batch - len(ids) if len(worlds) > cfg.batch else 0  # one compiled shape per run
-                ids_p = ids + [ids[-1]] * pad
+            shape, chunks = world_chunks(worlds, cfg.batch, shape)
+            for ids, ids_p in chunks:
                 key, sub = jax.random.split(key)
                 final, traj = run(jax.random.split(sub, len(ids_p)), env.task_batch(ids_p), expert_lib.plan_batch(env, ids_p))
                 final, traj = jax.device_get((final, traj))

@@ -14,8 +14,9 @@ when it needs more), then shuffled together. Batches run across epoch
 boundaries.
 
 Images leave the windows as uint8 and become float32 in [-1, 1] only when a
-batch is assembled (``float_images=False`` keeps uint8 so the train step can
-convert on device, saving host-to-device bandwidth).
+batch is assembled; ``float_images=False`` keeps them uint8, as the trainer does: its step converts
+them on the device (:func:`batch_images_to_float`), which takes that work off the host's loader
+threads (about half of a `gpu`-preset DP-Tr batch's host time) and sends a quarter of the bytes.
 """
 
 from __future__ import annotations
@@ -50,6 +51,12 @@ def images_to_float(images: Any) -> Any:
     return images.astype(np.float32) / 127.5 - 1.0
 
 
+def batch_images_to_float(batch: dict) -> dict:
+    """Every uint8 array of a batch (its images: nothing else in a batch is uint8) as :func:`images_to_float`;
+    the rest as it is. The trainer's step calls it on the device, on batches the loader left in uint8."""
+    return {k: images_to_float(v) if v.dtype == np.uint8 else v for k, v in batch.items()}
+
+
 def images_to_unit(images: Any) -> Any:
     """Images in the model's range [-1, 1] (NumPy or JAX arrays; a decoder's may overshoot) -> float32 in
     [0, 1], clipped: the range of the metrics and of saved pictures."""
@@ -66,6 +73,8 @@ class Loader:
     actions (B,chunk,7) float32 (normalized with ``action_stats``; exactly 0
     for actionless sources); language_id (B,) int32 into ``languages``;
     source_id (B,) int32 into ``sources``; t (B,) and trace_span (B,2) int32.
+    ``frames_read`` = (k, m): history holds only the last k frames and future the first m
+    (:func:`windows.cut_window`); the same windows otherwise.
     """
 
     def __init__(
@@ -80,6 +89,7 @@ class Loader:
         float_images: bool = True,
         load_images: bool = False,
         frame_latents: Sequence[dict | None] | None = None,
+        frames_read: tuple[int, int] | None = None,
     ):
         if not sources:
             raise ValueError("Loader needs at least one source")
@@ -88,6 +98,7 @@ class Loader:
         self.batch_size = int(batch_size)
         self.float_images = float_images
         self.prefetch = int(prefetch)
+        self.frames_read = None if frames_read is None else tuple(int(v) for v in frames_read)
         # Per source: demo -> cached VAE moments of its frames (history / future become latents), or None.
         self.frame_latents = tuple(frame_latents) if frame_latents is not None else (None,) * len(self.sources)
         if len(self.frame_latents) != len(self.sources):
@@ -180,7 +191,7 @@ class Loader:
         rng = np.random.default_rng([self.seed, epoch, position, 1])
         window = windows.cut_window(
             self._datasets[source_id], self._demo_names[source_id][demo_index], int(t), self.spec, rng,
-            self.action_stats, self.frame_latents[source_id],
+            self.action_stats, self.frame_latents[source_id], self.frames_read,
         )
         return source_id, window
 

@@ -232,17 +232,26 @@ def cut_window(
     rng: Any,
     action_stats: ActionStats | None = None,
     frame_latents: dict[str, np.ndarray] | None = None,
+    frames_read: tuple[int, int] | None = None,
 ) -> Window:
     """The window of ``demo`` anchored at step ``t``; ``rng`` (see traces.make_rng) draws the trace span.
 
     ``frame_latents`` (demo -> per-frame VAE moments, :mod:`sva_jax.data.latents`): history and future
-    are taken from it instead of the file's images (same indices, same clamping).
+    are taken from it instead of the file's images (same indices, same clamping). ``frames_read`` =
+    (k, m): only the last k >= 1 history frames and the first m future frames are read (with their masks),
+    for a model that looks at no others; the anchor, trace span and actions are the full window's.
     """
     info = dataset.info
     record = dataset.demos[demo]
     num_steps = record.num_samples
     hw = tuple(spec.image_hw) if spec.image_hw is not None else info.image_hw
     hist, hist_ok, fut, fut_ok = frame_indices(t, num_steps, spec)
+    if frames_read is not None:
+        k, m = frames_read
+        if not (1 <= k <= spec.history and 0 <= m <= spec.future):
+            raise ValueError(f"frames_read={frames_read}: 1 to {spec.history} history frames (the current one "
+                             f"included) and 0 to {spec.future} future frames")
+        hist, hist_ok, fut, fut_ok = hist[spec.history - k:], hist_ok[spec.history - k:], fut[:m], fut_ok[:m]
     if frame_latents is not None:
         frames = frame_latents[demo][np.concatenate([hist, fut])]
     else:
@@ -264,9 +273,9 @@ def cut_window(
             actions = action_stats.normalize(actions)
         actions = np.asarray(actions, np.float32)
     return Window(
-        history=frames[: spec.history],
+        history=frames[: len(hist)],
         history_mask=hist_ok,
-        future=frames[spec.history :],
+        future=frames[len(hist) :],
         future_mask=fut_ok,
         actions=actions,
         action_mask=action_mask,

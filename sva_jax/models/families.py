@@ -52,6 +52,10 @@ def _one_token(setup: Setup) -> int:
     return 1
 
 
+def _all_frames(setup: Setup) -> None:
+    return None
+
+
 @dataclasses.dataclass(frozen=True)
 class Family:
     """One model family. ``act`` / ``predict_video`` take images in [-1, 1] and return NORMALIZED actions.
@@ -66,6 +70,8 @@ class Family:
     * ``act(s, params, frozen, history, trace, lang, key) -> (B, chunk, 7)``
     * ``predict_video(...same...) -> (future (B, h, H, W, 3) in [-1, 1], actions)``, or None: no video head
     * ``encode_frames(s, frozen, frames) -> latents`` (FVD surrogate), or None
+    * ``frames_read(s) -> (k, m) | None``: the training windows' history and future frames ``inputs``
+      reads (the last k, the first m), which are all the loader reads; None: every one
     """
 
     name: str  # the value of --model
@@ -82,6 +88,7 @@ class Family:
     check: Callable[[Any], None] = _no_check  # TrainConfig cross-field checks (ValueError naming the fields)
     trace_modes: tuple[str, ...] = ()  # values --trace-mode accepts, the default first; (): the flag must stay unset
     uses_vae: bool = False  # trains in the frozen VAE's latent space: stages vae -> pretrain -> finetune
+    frames_read: Callable[[Setup], tuple[int, int] | None] = _all_frames
 
     @property
     def stages(self) -> tuple[str, ...]:
@@ -235,12 +242,16 @@ def _dp_act(s: Setup, params: Any, frozen: Any, history: Array, trace: Array, la
     return DiffusionPolicy(s.model).predict_actions(params, obs, *_dp_cond(s, trace, lang), key)
 
 
+def _dp_frames(s: Setup) -> tuple[int, int]:
+    return s.model.n_obs_steps, 0  # the observation frames; no future
+
+
 def _dp_family(name: str, cond_mode: str) -> Family:
     """Diffusion Policy on images (robot data only, finetune stage only)."""
     return Family(
         name=name, model_config=lambda cfg: _dp_config(cfg, cond_mode), run_name=lambda cfg: name,
         uses_trace=_dp_uses_trace, init=lambda s, key: DiffusionPolicy(s.model).init(key), inputs=_dp_inputs,
-        loss=_dp_loss, act=_dp_act, check=_check_dp,
+        loss=_dp_loss, act=_dp_act, check=_check_dp, frames_read=_dp_frames,
     )
 
 

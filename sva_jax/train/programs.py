@@ -110,6 +110,7 @@ class Program:
     cached_latents: bool = False  # history / future arrive as cached VAE moments (trainer builds the cache)
     setup: families.Setup | None = None  # the policy stages: what the family's functions are closed over
     text: np.ndarray | None = None  # (languages, D) instruction vectors, indexed by the loader's language_id
+    frames_read: tuple[int, int] | None = None  # the window frames model_inputs reads (Loader's frames_read)
 
 
 def text_table(cfg: TrainConfig, languages: tuple[str, ...]) -> np.ndarray:
@@ -178,5 +179,5 @@ def build(cfg: TrainConfig, stage: str, files: DataFiles, languages: tuple[str, 
         stage, init=functools.partial(family.init, s), loss=functools.partial(family.loss, s),
         model_inputs=lambda batch: family.inputs(s, batch, text), sources=sources,
         windows_per_batch=cfg.stage_config(stage).batch_size, tokens_per_sample=family.tokens_per_sample(s),
-        cached_latents=bool(s.cached), setup=s, text=text,
+        cached_latents=bool(s.cached), setup=s, text=text, frames_read=family.frames_read(s),
     )

@@ -29,7 +29,7 @@ from sva_jax.config import STAGES, TrainConfig
 from sva_jax.data import generate as generate_lib
 from sva_jax.data import hdf5, windows
 from sva_jax.data import latents as latents_lib
-from sva_jax.data.loader import Loader, Source, images_to_float, images_to_unit
+from sva_jax.data.loader import Loader, Source, batch_images_to_float, images_to_float, images_to_unit
 from sva_jax.logging.mcap_log import McapLogger
 from sva_jax.metrics import action as action_metrics
 from sva_jax.metrics import video as video_metrics
@@ -66,6 +66,8 @@ def peak_flops(device: Any, bf16: bool) -> float | None:
 def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, lr_schedule: optax.Schedule,
                     opt: Any, stage_key: Array) -> Callable:
     def step(state: dict, frozen: Any, batch: dict) -> tuple[dict, dict]:
+        """One optimizer step on ``batch`` (its images uint8, as the loader leaves them, or float)."""
+        batch = batch_images_to_float(batch)
         key = jax.random.fold_in(stage_key, state["step"])
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"], frozen, batch, key)
         grad_norm = optax.tree.norm(grads)
@@ -319,6 +321,12 @@ def _initial_params(ctx: StageContext, stage: str, program: programs.Program, ke
     return program.init(key)
 
 
+# Where the step loop's host waits, summed: "input" for the next batch (loader, then onto the device) while the
+# device runs the step before, "device" for that step to finish (the finite-loss check, one step late). A loop
+# whose input wait is most of its time and whose device wait is near zero is held up by its input.
+WAITS = ("input", "device")
+
+
 @dataclasses.dataclass
 class _StageRun:
     """One stage within one invocation: what the steps of :func:`run_stage` hand each other."""
@@ -341,6 +349,9 @@ class _StageRun:
     last_logged: dict = dataclasses.field(default_factory=dict)
     window_start: float = 0.0  # the current logging window: its start time and steps
     window_steps: int = 0
+    wall_s: dict = dataclasses.field(default_factory=dict)  # seconds of each phase of run_stage, this invocation
+    waits: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(WAITS, 0.0))  # in the step loop
+    window_waits: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(WAITS, 0.0))
 
     @property
     def steps(self) -> int:
@@ -353,11 +364,14 @@ class _StageRun:
 
 def run_stage(ctx: StageContext, stage: str) -> dict:
     """Train one stage to its last step (resuming from its checkpoint), evaluate it and mark it done."""
+    t = time.perf_counter()
     run = _prepare_stage(ctx, stage)
+    run.wall_s["prepare"] = time.perf_counter() - t
     try:
-        _restore(run)
-        _compile(run)
-        _train_steps(run)
+        for name, phase in (("restore", _restore), ("compile", _compile), ("steps", _train_steps)):
+            t = time.perf_counter()
+            phase(run)
+            run.wall_s[name] = time.perf_counter() - t
         return _finish_stage(run)
     finally:
         run.close()
@@ -383,13 +397,21 @@ def _prepare_stage(ctx: StageContext, stage: str) -> _StageRun:
         policy_lib.write_policy_json(ctx.run_dir, cfg, scale, ctx.stats, programs.window_spec(cfg), ctx.files.robot,
                                      ctx.files.video, ctx.languages)
     tables = frame_latents(ctx, program, frozen) if program.cached_latents else None
-    loader = Loader(program.sources, programs.window_spec(cfg), batch_size=rows // n_proc,
-                    seed=_host_seed(cfg.seed, stage), action_stats=ctx.stats, num_workers=cfg.data.num_workers,
-                    prefetch=cfg.data.prefetch, frame_latents=tables)
+    loader = stage_loader(cfg, program, ctx.stats, rows // n_proc, _host_seed(cfg.seed, stage), tables)
     ckpts = ckpt_lib.StageCheckpoints(ctx.run_dir, stage, cfg.keep_checkpoints)
     return _StageRun(ctx, stage, program, state, frozen, (state_sh, frozen_sh),
                      make_train_step(program.loss, tx, lr, cfg.optim, stage_key), loader, ckpts,
                      _held_out_probe(ctx, stage, program))
+
+
+def stage_loader(cfg: TrainConfig, program: programs.Program, stats: windows.ActionStats, batch_size: int,
+                 seed: int, tables: list | None = None, **overrides: Any) -> Loader:
+    """The loader a stage trains from: images left uint8 for the step to convert on the device, only the
+    frames the program reads, ``tables`` its latent cache. ``overrides``: Loader arguments, for benchmarks."""
+    kwargs = dict(action_stats=stats, num_workers=cfg.data.num_workers, prefetch=cfg.data.prefetch,
+                  float_images=False, frame_latents=tables, frames_read=program.frames_read)
+    return Loader(program.sources, programs.window_spec(cfg), batch_size=batch_size, seed=seed,
+                  **{**kwargs, **overrides})
 
 
 def _held_out_probe(ctx: StageContext, stage: str, program: programs.Program) -> Callable:
@@ -438,11 +460,15 @@ def _train_steps(run: _StageRun) -> None:
     try:
         for step in range(run.start, run.steps):
             if batch is None:
+                t = time.perf_counter()
                 batch = sharding.global_batch(run.program.model_inputs(next(run.loader)), ctx.mesh)
+                _waited(run, "input", time.perf_counter() - t)
             run.state, metrics = run.compiled(run.state, run.frozen, batch)
             batch, run.window_steps = None, run.window_steps + 1
             if pending is not None:
+                t = time.perf_counter()
                 _check_finite(pending, ckpts)
+                _waited(run, "device", time.perf_counter() - t)
             pending, done = (step, metrics), step + 1
             if done % cfg.log_every == 0 or done == run.steps:
                 _check_finite(pending, ckpts)
@@ -465,13 +491,20 @@ def _train_steps(run: _StageRun) -> None:
     ckpts.wait()
 
 
+def _waited(run: _StageRun, kind: str, seconds: float) -> None:
+    run.waits[kind] += seconds
+    run.window_waits[kind] += seconds
+
+
 def _log_train(run: _StageRun, step: int, metrics: dict, bar: Any) -> None:
     """Scalars of ``step`` and throughput since the last log line; starts a new logging window."""
     n_dev, rows = run.ctx.mesh.devices.size, run.program.windows_per_batch
-    rate = run.window_steps / (time.perf_counter() - run.window_start)
+    elapsed = time.perf_counter() - run.window_start
+    rate = run.window_steps / elapsed
     scalars = {k: float(v) for k, v in jax.device_get(metrics).items() if k != "finite"}
     scalars.update(steps_per_s=rate, samples_per_s=rate * rows,
-                   tokens_per_s=rate * rows * run.program.tokens_per_sample)
+                   tokens_per_s=rate * rows * run.program.tokens_per_sample,
+                   **{f"{k}_wait_frac": v / elapsed for k, v in run.window_waits.items()})
     peak = peak_flops(jax.devices()[0], run.ctx.cfg.bf16)
     if run.flops and peak:
         scalars["mfu"] = run.flops * rate / (peak * n_dev)
@@ -480,6 +513,7 @@ def _log_train(run: _StageRun, step: int, metrics: dict, bar: Any) -> None:
     bar.set_postfix(loss=f"{scalars['loss']:.4f}", lr=f"{scalars['lr']:.1e}", refresh=False)
     run.last_logged = scalars
     run.window_start, run.window_steps = time.perf_counter(), 0
+    run.window_waits = dict.fromkeys(WAITS, 0.0)
 
 
 def _log_samples(run: _StageRun, step: int) -> None:
@@ -500,12 +534,16 @@ def _extra(run: _StageRun, step: int) -> dict:
 def _finish_stage(run: _StageRun) -> dict:
     """Held-out metrics and samples of the final EMA weights, logged and written to the stage's done.json."""
     ctx, stage = run.ctx, run.stage
+    t = time.perf_counter()
     metrics, samples = run.probe(run.state["ema"], run.frozen)
     info: dict = {"step": run.steps, "compile_s": run.compile_s, "train": run.last_logged, "metrics": metrics,
                   "flops_per_step": run.flops, "devices": ctx.mesh.devices.size,
                   "state_bytes_per_device": sharding.bytes_per_device(run.state)}
     if stage == "vae":
         info["latent_scale"] = measure_latent_scale(ctx.cfg, run.state["ema"], _train_frames(run.loader))
+    # This invocation's wall time by phase (a resumed stage: its last invocation's) and the step loop's waits.
+    info["wall_s"] = {**run.wall_s, "finish": time.perf_counter() - t}
+    info["wait_s"] = dict(run.waits)
     if ctx.logger:
         ctx.logger.log_json(f"stage/{stage}", info, step=run.steps)
         if samples is not None:
@@ -515,8 +553,9 @@ def _finish_stage(run: _StageRun) -> dict:
 
 
 def _train_frames(loader: Loader) -> np.ndarray:
-    """Up to 256 training frames (the loader's first batch) on which the latent scale is measured."""
-    return _frames(loader.batch_at({"epoch": 0, "position": 0}))[:256]
+    """Up to 256 training frames (the loader's first batch, in [-1, 1]) on which the latent scale is measured."""
+    frames = _frames(loader.batch_at({"epoch": 0, "position": 0}))[:256]
+    return images_to_float(frames) if frames.dtype == np.uint8 else frames
 
 
 def _check_finite(pending: tuple[int, dict], ckpts: ckpt_lib.StageCheckpoints) -> None:
