@@ -452,6 +452,11 @@ class LoaderBench:
     def __post_init__(self):
         if self.batches < 1 or self.warmup < 0 or any(w < 1 for w in self.workers):
             raise ValueError("--batches must be >= 1, --warmup >= 0 and every --workers >= 1")
+        from sva_jax.models import families
+
+        stages = families.get(self.model).stages
+        if self.stage not in stages:
+            raise ValueError(f"--stage {self.stage}: --model {self.model} trains only the stages {list(stages)}")
 
 
 def _latent_tables(cfg, program) -> list[dict]:
@@ -491,12 +496,14 @@ def bench_loader(b: LoaderBench) -> dict:
     if b.before:
         variants["before"] = {"float_images": True, "frames_read": None}
     results = {"device": str(device.device_kind), "host_cores": os.cpu_count(), "preset": b.preset,
-               "model": b.model, "stage": b.stage, "batch_size": rows, "image_size": cfg.data.image_size,
+               "model": b.model, "stage": b.stage, "data_dir": cfg.data.resolved_dir(),
+               "batch_size": rows, "image_size": cfg.data.image_size,
                "latent_cache": tables is not None, "frames_read": program.frames_read, "variants": {}}
     for name, over in variants.items():
         row: dict = {}
         with trainer.stage_loader(cfg, program, stats, rows, b.seed, tables, num_workers=1, prefetch=0,
                                   **over) as loader:
+            results["epoch_windows"] = loader.epoch_size  # the training windows of the data
             for _ in range(b.warmup):
                 next(loader)
             t, host, put = time.perf_counter(), 0.0, 0.0

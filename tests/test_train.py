@@ -599,6 +599,7 @@ def test_loader_bench_measures_the_stage_loader_now_and_as_before(data_dir, tmp_
     bench.main(argv)
     doc = json.loads(out.read_text())
     assert doc["model"] == "dp_tr" and doc["frames_read"] == [2, 0] and not doc["latent_cache"]
+    assert doc["data_dir"] == data_dir and doc["epoch_windows"] > 0
     now, before = doc["variants"]["now"], doc["variants"]["before"]
     # Now: uint8 images, the two observation frames alone; before: float32 images, so four times the bytes.
     assert now["bytes_per_batch"] * 3 < before["bytes_per_batch"]
@@ -611,3 +612,6 @@ def test_loader_bench_measures_the_stage_loader_now_and_as_before(data_dir, tmp_
     capsys.readouterr()
     assert exit_code(bench.main, ["loader", "--workers", "0"]) == 2
     assert capsys.readouterr().err.strip().startswith("error: Error parsing LoaderBench: --batches must be")
+    assert exit_code(bench.main, ["loader", "--stage", "vae"]) == 2  # DP-Tr has no vae stage
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--stage vae: --model dp_tr trains only the stages ['finetune']" in err[0], err

@@ -16,7 +16,7 @@ boundaries.
 Images leave the windows as uint8 and become float32 in [-1, 1] only when a
 batch is assembled; ``float_images=False`` keeps them uint8, as the trainer does: its step converts
 them on the device (:func:`batch_images_to_float`), which takes that work off the host's loader
-threads (about half of a `gpu`-preset DP-Tr batch's host time) and sends a quarter of the bytes.
+threads (about 40 % of a `gpu`-preset DP-Tr batch's host time) and sends a quarter of the bytes.
 """
 
 from __future__ import annotations
