@@ -474,8 +474,8 @@ def _latent_tables(cfg, program) -> list[dict]:
 
 def bench_loader(b: LoaderBench) -> dict:
     from sva_jax import config as config_lib
+    from sva_jax.data import hdf5, windows
     from sva_jax.data import loader as loader_lib
-    from sva_jax.data import windows
     from sva_jax.train import programs, trainer
 
     cfg = config_lib.preset(b.preset, model=b.model)
@@ -484,7 +484,7 @@ def bench_loader(b: LoaderBench) -> dict:
     files = programs.data_files(cfg)
     datasets = trainer.open_datasets(files, cfg.data.after_success)
     try:
-        languages = tuple(sorted({d.info.language for d in datasets}))
+        languages = hdf5.languages(datasets)
         stats = windows.ActionStats.from_datasets(datasets, split="train")
     finally:
         for d in datasets:

@@ -375,6 +375,11 @@ class Dataset:
         self.close()
 
 
+def languages(datasets: Sequence[Dataset]) -> tuple[str, ...]:
+    """The datasets' instructions, each once, sorted: the order a batch's ``language_id`` indexes."""
+    return tuple(sorted({d.info.language for d in datasets}))
+
+
 def language_from_filename(path: str) -> tuple[str, str]:
     """(language, task name) the way LIBERO derives them from a file name.
 

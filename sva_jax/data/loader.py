@@ -125,7 +125,7 @@ class Loader:
         if action_stats is None and has_robot:
             action_stats = windows.ActionStats.from_datasets(self._datasets, split="train")
         self.action_stats = action_stats
-        self.languages = tuple(sorted({d.info.language for d in self._datasets}))
+        self.languages = hdf5.languages(self._datasets)
         self._language_id = [self.languages.index(d.info.language) for d in self._datasets]
 
         self._entries = []  # per source: (demo index, t) pairs

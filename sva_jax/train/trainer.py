@@ -148,7 +148,7 @@ def dataset_facts(cfg: TrainConfig, files: programs.DataFiles, datasets: list,
                   run_dir: str) -> tuple[windows.ActionStats, tuple]:
     """Action statistics (computed once per run, then read back) and the sorted instruction list, from
     ``datasets`` (the :func:`open_datasets` of ``files``)."""
-    languages = tuple(sorted({d.info.language for d in datasets}))
+    languages = hdf5.languages(datasets)
     stats_file = os.path.join(run_dir, "action_stats.json")
     if os.path.exists(stats_file):
         stats = windows.ActionStats.load(stats_file)
