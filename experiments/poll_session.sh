@@ -4,6 +4,10 @@
 ROOT=${ROOT:-runs/gpu-session}
 LOG=${LOG:-/tmp/gpu_session.log}
 end=$((SECONDS + ${1:-540}))
+if [[ ! -f $LOG ]]; then  # a fresh machine (the one that ran the session was given back): say so at once
+  echo "error: $LOG: no session on this machine (started on another machine, since given back?); nothing to follow" >&2
+  exit 3
+fi
 while (( SECONDS < end )); do
   grep -qE "done \(status|FAILED" "$LOG" 2>/dev/null && break
   sleep 10

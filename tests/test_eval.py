@@ -21,6 +21,7 @@ from sva_jax.data.windows import ActionStats, WindowSpec
 from sva_jax.eval import EvalConfig, EvalInputError, Episode, cli, harness, sketch
 from sva_jax.eval import episodes as episodes_lib
 from sva_jax.eval import metrics as eval_metrics
+from sva_jax.eval import policy as eval_policy
 from sva_jax.logging import annotation_polylines, decode_compressed_image, read_mcap
 from sva_jax.metrics import FVD_SURROGATE_NAME, wilson_interval
 from sva_jax.sim import camera as camera_lib
@@ -344,7 +345,7 @@ def test_held_out_run_writes_every_output(bundle_run):
     timing = doc["timing"]  # compile timed apart from the rollouts; every executed step counted
     assert timing["compile_s"] > 0 and timing["run_s"] > 0 and timing["worlds"] == len(TASKS)
     programs = timing["compile_programs_s"]  # each program's compile apart; they add up to the total
-    assert set(programs) == {"render", "start", "replan"} and min(programs.values()) >= 0
+    assert set(programs) == {"render", "start", "plan", "execute"} and min(programs.values()) >= 0
     assert sum(programs.values()) == pytest.approx(timing["compile_s"])
     assert timing["compile_max_program_s"] == pytest.approx(max(programs.values()))  # one scene here
     assert timing["control_steps"] == len(TASKS) * LIMIT
@@ -366,6 +367,20 @@ def test_held_out_run_writes_every_output(bundle_run):
 
 
 @pytest.mark.slow
+def test_learned_policies_share_one_execute_program(bundle_run, env):
+    """The env's control steps are one compiled program for every bundle (the chunk passed through); each
+    policy plans with its own, and the expert, which overrides every action, executes with its own."""
+    _, _, _, stats, run_dir = bundle_run
+    first, second = (eval_policy.from_bundle(_stand_in_bundle(run_dir, "unused", stats)) for _ in range(2))
+    videos = np.array([0, 2])
+    plan_a, execute_a, ring_a = harness._make_replan(env, first, 8, videos)
+    plan_b, execute_b, ring_b = harness._make_replan(env, second, 8, videos)
+    assert execute_a is execute_b and plan_a is not plan_b and ring_a.length == ring_b.length
+    assert harness._make_replan(env, first, 8, videos)[0] is plan_a  # the same policy again: its plan reused
+    assert harness._make_replan(env, first, 8, np.array([1]))[1] is not execute_a  # other video worlds
+    assert harness._make_replan(env, eval_policy.expert_policy(HW, 8), 8, videos)[1] is not execute_a
+
+
 def test_reported_trace_error_is_the_metrics_trace_function(bundle_run):
     results, out, _, _, _ = bundle_run
     with open(os.path.join(out, "metrics.json")) as f:

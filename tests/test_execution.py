@@ -332,6 +332,9 @@ def test_gpu_session_script_trains_evaluates_and_resumes_on_the_tiny_preset(data
     names = tarfile.open(out / "session.tgz").getnames()
     assert "results/sva-held_out.json" in names and any(n.endswith(".mp4") for n in names), names
     assert not any("checkpoints" in n for n in names)
+    fresh = _session(dict(env, OUT=str(tmp_path / "out2"), LOG=str(tmp_path / "absent.log")), "30",
+                     script="poll_session.sh")  # a machine that never ran the session: refused at once, not polled
+    assert fresh.returncode == 3 and fresh.stderr.startswith("error: ") and "absent.log" in fresh.stderr, fresh
     # The archive, unpacked, is what experiments.session_report turns into the committed JSON.
     unpacked = tmp_path / "unpacked"
     tarfile.open(out / "session.tgz").extractall(unpacked, filter="data")

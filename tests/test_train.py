@@ -87,7 +87,10 @@ def test_all_stages_run_and_record(full_run):
     for stage in ("vae", "pretrain", "finetune"):  # where each stage's time went, and the step loop's waits
         wall, waits = results[stage]["wall_s"], results[stage]["wait_s"]
         assert set(wall) == {"prepare", "restore", "compile", "steps", "finish"} and min(wall.values()) >= 0
-        assert set(waits) == {"input", "device"} and sum(waits.values()) <= wall["steps"]
+        assert set(waits) == {"input", "dispatch", "device"} and sum(waits.values()) <= wall["steps"]
+        parts = results[stage]["prepare_s"]  # the prepare phase by part, in order: they add up to it
+        assert list(parts) == ["frozen", "build", "init", "latent_cache", "loader"]
+        assert min(parts.values()) >= 0 and sum(parts.values()) <= wall["prepare"]
         assert 0 <= results[stage]["train"]["input_wait_frac"] <= 1
     finetune = results["finetune"]["metrics"]
     assert np.isfinite(finetune["valid_action_mse"]) and np.isfinite(finetune["valid_joint_action_mse"])

@@ -2,10 +2,11 @@
 
 Every episode (task, initial state, trace) of a scene is a world of one
 batch; tasks are data (``env.task_batch``), so one compiled replanning step
-serves them all. A replanning step is one jitted function: read the frame
-history, let the policy plan an action chunk, run ``execute_steps`` control
-steps (the policy's ``control`` may override each action, as the expert
-does), return the poses of what the next plan and the sampled videos need.
+serves them all. A replanning step is two jitted functions: ``plan`` reads
+the frame history and lets the policy plan an action chunk; ``execute`` runs
+``execute_steps`` control steps (the policy's ``control`` may override each
+action, as the expert does) and returns the poses of what the next plan and
+the sampled videos need. Every learned policy shares one ``execute``.
 Python iterates it under a tqdm bar, renders those poses with the env's
 frame renderer (``sim.render.FrameRenderer``: one compiled render program
 of one chunk shape, the one data generation uses, so a machine compiles it
@@ -28,7 +29,7 @@ import functools
 import math
 import sys
 import time
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -131,37 +132,61 @@ def _history_layout(window, execute_steps: int) -> tuple[int, int, np.ndarray, n
     return g, ring, positions, offsets
 
 
-_REPLANS: dict = {}  # (env, id(policy), execute_steps, video worlds) -> (policy, (jitted replan, ring))
+# A replanning step is two compiled programs: ``plan`` (the policy's, once per replan) and ``execute`` (the
+# control steps of the env, which depend on the policy only through its ``control`` function). Every learned
+# policy passes its chunk through the same ``control``, so one execute program per scene batch serves them
+# all: compiled once per process and, through JAX's persistent cache, loaded by the next evaluation on the
+# machine. Most of a replanning step's compile is the MJX physics of the execute program (BUILD_NOTES.md).
+_PROGRAMS: dict = {}  # key -> (owner kept alive with its key, jitted program)
+
+
+def _cached(key: tuple, owner: Any, build: Callable[[], Any]):
+    hit = _PROGRAMS.get(key)
+    if hit is not None and hit[0] is owner:
+        return hit[1]
+    if len(_PROGRAMS) >= 16:
+        _PROGRAMS.pop(next(iter(_PROGRAMS)))
+    _PROGRAMS[key] = (owner, build())
+    return _PROGRAMS[key][1]
 
 
 def _make_replan(env, policy: EvalPolicy, execute_steps: int, video_worlds: np.ndarray):
-    """The jitted replanning step, reused for the same (env, policy, execute_steps, video worlds), so that
-    evaluating one policy again (the steering page, notebooks) hits JAX's compiled-program cache."""
-    key = (env, id(policy), int(execute_steps), tuple(np.asarray(video_worlds).tolist()))
-    hit = _REPLANS.get(key)
-    if hit is not None and hit[0] is policy:
-        return hit[1]
-    if len(_REPLANS) >= 8:
-        _REPLANS.pop(next(iter(_REPLANS)))
-    _REPLANS[key] = (policy, _build_replan(env, policy, execute_steps, video_worlds))
-    return _REPLANS[key][1]
-
-
-def _build_replan(env, policy: EvalPolicy, execute_steps: int, video_worlds: np.ndarray):
+    """``(plan, execute, ring)``: the jitted programs of a replanning step, reused for the same env, policy (plan)
+    or ``control`` (execute), execute_steps and video worlds, so evaluating again hits the compiled programs."""
     g, ring, positions, offsets = _history_layout(policy.window, execute_steps)
-    blocks = execute_steps // g
-    has_video = len(video_worlds) > 0
+    videos = tuple(np.asarray(video_worlds).tolist())
+    plan = _cached(("plan", env, id(policy), int(execute_steps)), policy,
+                   lambda: _build_plan(env, policy, execute_steps, offsets))
+    execute = _cached(("execute", env, policy.control, int(execute_steps), g, videos), policy.control,
+                      lambda: _build_execute(env, policy.control, execute_steps, g, np.asarray(videos, np.int32)))
+    return plan, execute, _Ring(ring, positions)
 
-    def replan(loop, history, trace_img, lang, key):
+
+def _build_plan(env, policy: EvalPolicy, execute_steps: int, offsets: np.ndarray):
+    """``plan(loop, history, trace_img, lang, key) -> (carry, actions (B, execute_steps, 7))``."""
+
+    def plan(loop, history, trace_img, lang, key):
         state, carry, t = loop
         mask = jnp.broadcast_to((t - offsets) >= 0, history.shape[:2])
         obs = PlanInput(state=state, history=loader.images_to_float(history), history_mask=mask,
                         trace=trace_img, lang=lang)
         carry, chunk = policy.plan(env, carry, obs, key)
+        return carry, chunk[:, :execute_steps]
+
+    return jax.jit(plan)
+
+
+def _build_execute(env, control: Callable, execute_steps: int, g: int, video_worlds: np.ndarray):
+    """``execute(loop, actions) -> (loop, out)``: ``execute_steps`` control steps in blocks of ``g``."""
+    blocks = execute_steps // g
+    has_video = len(video_worlds) > 0
+
+    def execute(loop, actions):
+        state, carry, t = loop
 
         def control_step(c, i):
             st, pc = c
-            pc, action = policy.control(env, pc, st, chunk[:, i])
+            pc, action = control(env, pc, st, actions[:, i])
             new = jax.vmap(env.step)(st, action)
             out = {"ee_pixel": new.obs["ee_pixel"], "active": ~st.done}
             if has_video:
@@ -178,7 +203,7 @@ def _build_replan(env, policy: EvalPolicy, execute_steps: int, video_worlds: np.
         return (state, carry, t + execute_steps), out
 
     # The loop carry is consumed by the next call: donate it so a long run reuses its buffers.
-    return jax.jit(replan, donate_argnums=(0,)), _Ring(ring, positions)
+    return jax.jit(execute, donate_argnums=(0,))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -324,10 +349,12 @@ def _rollout_scene(policy: EvalPolicy, scene: _SceneInputs, cfg: EvalConfig) -> 
     start, start_compile_s = _compile(_start_fn(env), qpos, scene.task_batch)
     state = start(qpos, scene.task_batch)
     frame0 = frames.render(Poses.from_data(state.data))
-    replan, ring = _make_replan(env, policy, cfg.execute_steps, scene.video_worlds)
+    plan, execute, ring = _make_replan(env, policy, cfg.execute_steps, scene.video_worlds)
     ring_frames = ring.start(frame0)
     loop = (state, policy.init(env, scene.task_ids), jnp.int32(0))
-    replan, replan_compile_s = _compile(replan, loop, ring.history(ring_frames), scene.trace_img, scene.lang, key)
+    plan, plan_compile_s = _compile(plan, loop, ring.history(ring_frames), scene.trace_img, scene.lang, key)
+    carry, actions = plan.out_info
+    execute, execute_compile_s = _compile(execute, (state, carry, loop[2]), actions)
     paths = [[p] for p in np.asarray(state.obs["ee_pixel"])]
     video = {int(v): [np.asarray(frame0[v])] for v in scene.video_worlds}
     limits = np.asarray(scene.task_batch.max_steps)
@@ -336,7 +363,8 @@ def _rollout_scene(policy: EvalPolicy, scene: _SceneInputs, cfg: EvalConfig) -> 
                desc=f"eval {scene.name} ({n} worlds)", disable=not cfg.progress)
     replans = 0
     for r in bar:
-        loop, out = replan(loop, ring.history(ring_frames), scene.trace_img, scene.lang, jax.random.fold_in(key, r))
+        carry, actions = plan(loop, ring.history(ring_frames), scene.trace_img, scene.lang, jax.random.fold_in(key, r))
+        loop, out = execute((loop[0], carry, loop[2]), actions)
         out = jax.device_get(out)
         new_frames, video_frames = _render_replan(frames, out, scene.video_worlds)
         ring_frames = ring.push(ring_frames, new_frames)
@@ -350,7 +378,8 @@ def _rollout_scene(policy: EvalPolicy, scene: _SceneInputs, cfg: EvalConfig) -> 
         members=scene.members, success=np.asarray(out["success"], bool), steps=np.asarray(out["step"]),
         limits=limits, paths=[np.asarray(p, np.float32) for p in paths],
         frames={scene.members[v]: np.stack(f) for v, f in video.items()},
-        compile_s={"render": render_compile_s, "start": start_compile_s, "replan": replan_compile_s}, replans=replans)
+        compile_s={"render": render_compile_s, "start": start_compile_s, "plan": plan_compile_s,
+                   "execute": execute_compile_s}, replans=replans)
 
 
 def _append_steps(out: dict, paths: list[list], video: dict[int, list], video_frames: list[np.ndarray],
@@ -388,7 +417,7 @@ def _episode_results(episodes: Sequence[Episode], rollouts: Sequence[_SceneRollo
 def _timing(rollouts: Sequence[_SceneRollout], results: Sequence[EpisodeResult], wall_s: float) -> dict:
     """Compilation apart from the rollout wall time a user sees once the programs exist (host work included).
 
-    ``compile_s`` is the total; ``compile_programs_s`` each program's (render, start, replan) summed over
+    ``compile_s`` is the total; ``compile_programs_s`` each program's (render, start, plan, execute) summed over
     scenes, and ``compile_max_program_s`` the longest single program's compile (the budget is per program)."""
     per_program: dict[str, float] = {}
     for r in rollouts:

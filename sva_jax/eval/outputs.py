@@ -163,7 +163,7 @@ def format_table(metrics: dict) -> str:
 
 
 def _programs(timing: dict) -> str:
-    """" (render 1.3 s, start 4.0 s, replan 55.2 s)" where the timing has each program's compile."""
+    """" (render 1.3 s, start 4.0 s, plan 8.1 s, execute 47.0 s)" where the timing has each program's compile."""
     programs = timing.get("compile_programs_s")
     return "" if not programs else " (" + ", ".join(f"{k} {v:.1f} s" for k, v in programs.items()) + ")"
 

@@ -69,14 +69,22 @@ def from_bundle(bundle) -> EvalPolicy:
     def plan(env, carry, obs: PlanInput, key):
         return carry, bundle.act(obs.history, obs.history_mask, obs.trace, obs.lang, key)
 
-    def control(env, carry, state, action):
-        return carry, action
-
     return EvalPolicy(
         name=bundle.name, window=bundle.window, uses_trace=bundle.uses_trace,
-        embed_language=bundle.embed_language, init=lambda env, task_ids: (), plan=plan, control=control,
+        embed_language=bundle.embed_language, init=lambda env, task_ids: (), plan=plan, control=execute_chunk,
         bundle=bundle,
     )
+
+
+def execute_chunk(env, carry, state, action):
+    """A learned policy's ``control``: the chunk's action as planned. One function for every bundle, so the
+    harness compiles one execute program per scene batch for all of them."""
+    return carry, action
+
+
+def expert_control(env, carry, state, action):
+    """The expert's ``control``: ``sim.rollout.expert_act`` on the state, whatever was planned."""
+    return rollout.expert_act(env, carry, state)
 
 
 def expert_policy(image_hw: tuple[int, int] = (128, 128), execute_steps: int = 8) -> EvalPolicy:
@@ -93,14 +101,11 @@ def expert_policy(image_hw: tuple[int, int] = (128, 128), execute_steps: int = 8
         b = obs.history.shape[0]
         return carry, jnp.zeros((b, execute_steps, 7), jnp.float32)
 
-    def control(env, carry, state, action):
-        return rollout.expert_act(env, carry, state)
-
     return EvalPolicy(
         name="expert", window=WindowSpec(history=1, future=1, stride=execute_steps, chunk=execute_steps,
                                          image_hw=tuple(image_hw)),
         uses_trace=False, embed_language=lambda langs: np.zeros((len(langs), 1), np.float32),
-        init=init, plan=plan, control=control,
+        init=init, plan=plan, control=expert_control,
     )
 
 

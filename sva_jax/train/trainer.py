@@ -322,9 +322,11 @@ def _initial_params(ctx: StageContext, stage: str, program: programs.Program, ke
 
 
 # Where the step loop's host waits, summed: "input" for the next batch (loader, then onto the device) while the
-# device runs the step before, "device" for that step to finish (the finite-loss check, one step late). A loop
-# whose input wait is most of its time and whose device wait is near zero is held up by its input.
-WAITS = ("input", "device")
+# device runs the step before; "dispatch" in the call that enqueues the step (on a GPU the host launches its
+# kernels there, and waits for room in the device's queue, which a second training process on the GPU fills);
+# "device" for the step before to finish (the finite-loss check, one step late). A loop whose input wait is most
+# of its time and whose other waits are near zero is held up by its input.
+WAITS = ("input", "dispatch", "device")
 
 
 @dataclasses.dataclass
@@ -350,6 +352,7 @@ class _StageRun:
     window_start: float = 0.0  # the current logging window: its start time and steps
     window_steps: int = 0
     wall_s: dict = dataclasses.field(default_factory=dict)  # seconds of each phase of run_stage, this invocation
+    prepare_s: dict = dataclasses.field(default_factory=dict)  # the prepare phase by part
     waits: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(WAITS, 0.0))  # in the step loop
     window_waits: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(WAITS, 0.0))
 
@@ -378,10 +381,19 @@ def run_stage(ctx: StageContext, stage: str) -> dict:
 
 
 def _prepare_stage(ctx: StageContext, stage: str) -> _StageRun:
-    """Program, fresh (or pretrained) sharded state, frozen weights, loader and checkpoint manager."""
+    """Program, fresh (or pretrained) sharded state, frozen weights, loader and checkpoint manager; the seconds
+    of each part in the run's ``prepare_s`` (done.json)."""
     cfg, mesh = ctx.cfg, ctx.mesh
+    parts, t = {}, time.perf_counter()
+
+    def part(name: str) -> None:
+        nonlocal t
+        parts[name], t = time.perf_counter() - t, time.perf_counter()
+
     frozen, scale = _frozen_for(ctx, stage)
+    part("frozen")
     program = programs.build(cfg, stage, ctx.files, ctx.languages, scale)
+    part("build")
     rows, n_dev, n_proc = program.windows_per_batch, mesh.devices.size, jax.process_count()
     if rows % n_dev or rows % n_proc:
         raise ValueError(f"{stage}: batch of {rows} windows does not split over {n_dev} devices / "
@@ -392,16 +404,19 @@ def _prepare_stage(ctx: StageContext, stage: str) -> _StageRun:
     state = init_state(_initial_params(ctx, stage, program, jax.random.fold_in(stage_key, 10**6)), tx)
     state_sh = sharding.state_sharding(state, mesh, cfg.fsdp)
     frozen_sh = sharding.state_sharding(frozen, mesh, False)
-    state, frozen = jax.device_put(state, state_sh), jax.device_put(frozen, frozen_sh)
+    state, frozen = jax.block_until_ready((jax.device_put(state, state_sh), jax.device_put(frozen, frozen_sh)))
+    part("init")  # fresh parameters (the initializer compiled and run) or the pretrained ones, optimizer state
     if stage == "finetune":
         policy_lib.write_policy_json(ctx.run_dir, cfg, scale, ctx.stats, programs.window_spec(cfg), ctx.files.robot,
                                      ctx.files.video, ctx.languages)
     tables = frame_latents(ctx, program, frozen) if program.cached_latents else None
+    part("latent_cache")
     loader = stage_loader(cfg, program, ctx.stats, rows // n_proc, _host_seed(cfg.seed, stage), tables)
     ckpts = ckpt_lib.StageCheckpoints(ctx.run_dir, stage, cfg.keep_checkpoints)
+    part("loader")
     return _StageRun(ctx, stage, program, state, frozen, (state_sh, frozen_sh),
                      make_train_step(program.loss, tx, lr, cfg.optim, stage_key), loader, ckpts,
-                     _held_out_probe(ctx, stage, program))
+                     _held_out_probe(ctx, stage, program), prepare_s=parts)
 
 
 def stage_loader(cfg: TrainConfig, program: programs.Program, stats: windows.ActionStats, batch_size: int,
@@ -463,7 +478,9 @@ def _train_steps(run: _StageRun) -> None:
                 t = time.perf_counter()
                 batch = sharding.global_batch(run.program.model_inputs(next(run.loader)), ctx.mesh)
                 _waited(run, "input", time.perf_counter() - t)
+            t = time.perf_counter()
             run.state, metrics = run.compiled(run.state, run.frozen, batch)
+            _waited(run, "dispatch", time.perf_counter() - t)
             batch, run.window_steps = None, run.window_steps + 1
             if pending is not None:
                 t = time.perf_counter()
@@ -543,6 +560,7 @@ def _finish_stage(run: _StageRun) -> dict:
         info["latent_scale"] = measure_latent_scale(ctx.cfg, run.state["ema"], _train_frames(run.loader))
     # This invocation's wall time by phase (a resumed stage: its last invocation's) and the step loop's waits.
     info["wall_s"] = {**run.wall_s, "finish": time.perf_counter() - t}
+    info["prepare_s"] = dict(run.prepare_s)
     info["wait_s"] = dict(run.waits)
     if ctx.logger:
         ctx.logger.log_json(f"stage/{stage}", info, step=run.steps)
