@@ -141,6 +141,8 @@ _PROGRAMS: dict = {}  # key -> (owner kept alive with its key, jitted program)
 
 
 def _cached(key: tuple, owner: Any, build: Callable[[], Any]):
+    """The program stored under ``key`` if ``owner`` (what it closes over) is the one it was built for, else
+    ``build()``'s, stored; the oldest of 16 is dropped."""
     hit = _PROGRAMS.get(key)
     if hit is not None and hit[0] is owner:
         return hit[1]
