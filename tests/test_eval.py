@@ -381,6 +381,7 @@ def test_learned_policies_share_one_execute_program(bundle_run, env):
     assert harness._make_replan(env, eval_policy.expert_policy(HW, 8), 8, videos)[1] is not execute_a
 
 
+@pytest.mark.slow
 def test_reported_trace_error_is_the_metrics_trace_function(bundle_run):
     results, out, _, _, _ = bundle_run
     with open(os.path.join(out, "metrics.json")) as f:
