@@ -31,7 +31,7 @@ import platform
 import re
 import sys
 import time
-from typing import Literal
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -279,10 +279,23 @@ def _median_latency(fn, args, repeats: int) -> float:
     return float(np.median(times))
 
 
-def bench_models(b: ModelBench) -> dict:
+@dataclasses.dataclass
+class StepInputs:
+    """What one finetune step of a preset's model takes, on a random batch of the loader's shapes."""
+
+    cfg: Any
+    program: Any
+    key: Any
+    frozen: dict
+    batch: dict  # as the step sees it (cached latents where the program reads them)
+    images: dict  # the same batch as images (what a policy sees)
+    state: dict
+    train_step: Any  # trainer.make_train_step's step, not jitted
+
+
+def step_inputs(b: ModelBench) -> StepInputs:
     from sva_jax import config as config_lib
     from sva_jax.train import optim, programs, trainer
-    from sva_jax.train import policy as policy_lib
 
     cfg = config_lib.preset(b.preset, model=b.model, latent_cache=b.latent_cache)
     inf = {"num_inference_steps": b.inference_steps}
@@ -309,18 +322,28 @@ def bench_models(b: ModelBench) -> dict:
         "has_actions": np.ones((n,), bool),
         "language_id": np.zeros((n,), np.int32),
     }
-    images = dict(fake)  # policy latency below: policies see images
+    images = dict(fake)
     if program.cached_latents:  # what the loader hands the step: posterior moments of each frame
         lat = (cfg.vae.latent_size, cfg.vae.latent_size, 2 * cfg.vae.latent_channels)
         fake["history"] = rng.normal(size=(n, d.history) + lat).astype(np.float32)
         fake["future"] = rng.normal(size=(n, d.future) + lat).astype(np.float32)
     batch = jax.tree.map(jnp.asarray, program.model_inputs(fake))
     tx, lr = optim.optimizer(sc, cfg.optim), optim.schedule(sc, cfg.optim)
-    params = program.init(key)
-    state = trainer.init_state(params, tx)
-    train_step = trainer.make_train_step(program.loss, tx, lr, cfg.optim, key)
+    state = trainer.init_state(program.init(key), tx)
+    return StepInputs(cfg, program, key, frozen, batch, images, state,
+                      trainer.make_train_step(program.loss, tx, lr, cfg.optim, key))
+
+
+def bench_models(b: ModelBench) -> dict:
+    from sva_jax.train import policy as policy_lib
+    from sva_jax.train import trainer
+
+    inputs = step_inputs(b)
+    cfg, program, key, frozen, batch, images = (inputs.cfg, inputs.program, inputs.key, inputs.frozen,
+                                                inputs.batch, inputs.images)
+    state, train_step, params, n = inputs.state, inputs.train_step, inputs.state["params"], cfg.finetune.batch_size
     flops = trainer.step_flops(train_step, state, frozen, batch)
-    step = jax.jit(train_step, donate_argnums=(0,))
+    step = runtime.jit_model(train_step, donate_argnums=(0,))
     t = time.perf_counter()
     lowered = step.lower(state, frozen, batch)
     compiled = lowered.compile()

@@ -21,12 +21,13 @@ from __future__ import annotations
 
 import os
 
-CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
+FUSION_EMITTERS = "xla_cpu_use_fusion_emitters"
+CPU_FLAG = f"--{FUSION_EMITTERS}=false"
 
 
 def cpu_xla_flags(flags: str) -> str:
     """``XLA_FLAGS`` with the CPU fusion-emitter option added, unless it is already set either way."""
-    if "xla_cpu_use_fusion_emitters" in flags:
+    if FUSION_EMITTERS in flags:
         return flags
     return f"{flags} {CPU_FLAG}".strip()
 
@@ -54,6 +55,29 @@ def cache_dir() -> str | None:
         return None
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "sva_jax", "jax")
+
+
+def model_compiler_options() -> dict | None:
+    """XLA options for the networks' programs (train steps, encoders, samplers): on the CPU, the fusion
+    emitters back on for them alone.
+
+    :func:`configure` turns the emitters off for the whole process for MJX's sake, but without them XLA:CPU
+    compiles a reduction over an array with a unit axis very slowly: a sum over a (2, 1, 32, 64) array
+    11.4 s against 0.1 s, and the tiny SVA finetune step about three times longer (BUILD_NOTES.md,
+    "Install quirks"). None where the process has them on (``XLA_FLAGS`` does not turn them off) or the
+    programs are not the CPU's: XLA builds that do not know the option refuse it.
+    """
+    import jax
+
+    off = f"{FUSION_EMITTERS}=false" in os.environ.get("XLA_FLAGS", "")
+    return {FUSION_EMITTERS: True} if off and jax.default_backend() == "cpu" else None
+
+
+def jit_model(fn, **kwargs):
+    """``jax.jit`` for a program of the networks alone (no MJX inside): :func:`model_compiler_options`."""
+    import jax
+
+    return jax.jit(fn, compiler_options=model_compiler_options(), **kwargs)
 
 
 def configure() -> None:

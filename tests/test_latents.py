@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from sva_jax import runtime
 from sva_jax.data import hdf5, latents, windows
 from sva_jax.data.loader import Loader, Source, images_to_float
 from sva_jax.models import sva as sva_lib
@@ -39,7 +40,7 @@ def vae_params():
 
 @pytest.fixture(scope="module")
 def encode(vae_params):
-    fn = jax.jit(lambda x: jnp.concatenate(vae_lib.encode(vae_params, images_to_float(x), VAE), axis=-1))
+    fn = runtime.jit_model(lambda x: jnp.concatenate(vae_lib.encode(vae_params, images_to_float(x), VAE), axis=-1))
     calls = []
 
     def counted(frames):

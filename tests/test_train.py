@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from conftest import exit_code
 
-from sva_jax import bench
+from sva_jax import bench, runtime
 from sva_jax import config as config_lib
 from sva_jax.data import hdf5, loader
 from sva_jax.logging import read_mcap, read_scalars
@@ -434,11 +434,12 @@ def test_bundle_acts_in_environment_units(full_run, tmp_path):
     history = rng.uniform(-1, 1, (b, hist, h, w, 3)).astype(np.float32)
     trace = rng.uniform(-1, 1, (b, h, w, 3)).astype(np.float32)
     lang = bundle.embed_language(["put the cube in the basket"] * b)
-    actions = jax.jit(bundle.act)(history, np.ones((b, hist), bool), trace, lang, jax.random.PRNGKey(0))
+    actions = runtime.jit_model(bundle.act)(history, np.ones((b, hist), bool), trace, lang, jax.random.PRNGKey(0))
     assert actions.shape == (b, bundle.window.chunk, 7) and np.isfinite(np.asarray(actions)).all()
     lo, hi = bundle.action_stats.minimum, bundle.action_stats.maximum  # clip_sample keeps [-1, 1] -> [min, max]
     assert (np.asarray(actions) >= lo - 1e-4).all() and (np.asarray(actions) <= hi + 1e-4).all()
-    future, _ = jax.jit(bundle.predict_video)(history, np.ones((b, hist), bool), trace, lang, jax.random.PRNGKey(1))
+    future, _ = runtime.jit_model(bundle.predict_video)(history, np.ones((b, hist), bool), trace, lang,
+                                                        jax.random.PRNGKey(1))
     assert future.shape == (b, bundle.window.future, h, w, 3)
     with pytest.raises(checkpoint.RunFolderError, match="does not exist"):
         policy.load_bundle(cfg.run_dir + "-missing")
@@ -512,6 +513,7 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent(
     import jax, jax.numpy as jnp, numpy as np
     sys.path.insert(0, {tests!r})
     from test_train import tiny_config
+    from sva_jax import runtime
     from sva_jax.models import vae
     from sva_jax.train import optim, programs, sharding, trainer
 
@@ -539,8 +541,8 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent(
             state = trainer.init_state(params, tx)
             sh = sharding.state_sharding(state, mesh, fsdp)
             fsh = sharding.state_sharding(frozen, mesh, False)
-            fn = jax.jit(step, in_shardings=(sh, fsh, sharding.batch_sharding(mesh)),
-                         out_shardings=(sh, sharding.replicated(mesh)))
+            fn = runtime.jit_model(step, in_shardings=(sh, fsh, sharding.batch_sharding(mesh)),
+                                   out_shardings=(sh, sharding.replicated(mesh)))  # as the trainer compiles it
             st, m = fn(jax.device_put(state, sh), jax.device_put(frozen, fsh), sharding.global_batch(batch, mesh))
             st, m = fn(st, jax.device_put(frozen, fsh), sharding.global_batch(batch, mesh))
             if fsdp:
@@ -557,6 +559,23 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent(
     print("RESULT " + json.dumps(out))
     """
 )
+
+
+def test_model_programs_compile_with_the_cpu_fusion_emitters(monkeypatch):
+    """The process keeps XLA:CPU's fusion emitters off for MJX (conftest, runtime.configure); a network's
+    program turns them back on, without which a sum over an array with a unit axis took 11 s to compile."""
+    import time
+
+    assert "--xla_cpu_use_fusion_emitters=false" in os.environ["XLA_FLAGS"]
+    assert runtime.model_compiler_options() == {"xla_cpu_use_fusion_emitters": True}
+    with monkeypatch.context() as m:  # emitters on for the process: nothing to turn back on
+        m.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/d")
+        assert runtime.model_compiler_options() is None
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 1, 32, 64)), jnp.float32)
+    t = time.perf_counter()
+    total = runtime.jit_model(lambda a: jnp.sum(jnp.square(a)) + 3.0).lower(x).compile()(x)
+    assert time.perf_counter() - t < 3.0
+    assert float(total) == pytest.approx(float(np.sum(np.square(np.asarray(x)))) + 3.0, rel=1e-5)
 
 
 def test_data_parallel_step_equals_single_device(data_dir, tmp_path):

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from sva_jax import runtime
 from sva_jax.data import loader, traces
 from sva_jax.eval import metrics as eval_metrics
 from sva_jax.eval.config import EvalConfig
@@ -175,7 +176,7 @@ def _build_plan(env, policy: EvalPolicy, execute_steps: int, offsets: np.ndarray
         carry, chunk = policy.plan(env, carry, obs, key)
         return carry, chunk[:, :execute_steps]
 
-    return jax.jit(plan)
+    return runtime.jit_model(plan)  # the policy's networks: no MJX
 
 
 def _build_execute(env, control: Callable, execute_steps: int, g: int, video_worlds: np.ndarray):

@@ -11,11 +11,11 @@ from __future__ import annotations
 import math
 from typing import Any, Callable, Sequence
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from sva_jax import metrics as metrics_lib
+from sva_jax import runtime
 
 
 def _pad(curves: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -92,7 +92,7 @@ def vae_video_features(encode_frames: Callable[[Any], Any], grid: int = 2) -> Ca
     Fréchet covariance small enough to estimate from a few hundred windows;
     concatenating over time keeps motion in the features.
     """
-    encode = jax.jit(encode_frames)
+    encode = runtime.jit_model(encode_frames)
 
     def features(videos: Any) -> np.ndarray:
         v = jnp.asarray(videos, jnp.float32)

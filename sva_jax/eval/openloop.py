@@ -42,6 +42,7 @@ import jax
 import numpy as np
 
 from sva_jax import metrics as metrics_lib
+from sva_jax import runtime
 from sva_jax.data import hdf5, loader, traces, windows
 from sva_jax.eval.episodes import EvalInputError
 from sva_jax.eval.metrics import vae_video_features
@@ -188,8 +189,8 @@ def open_loop_metrics(bundle, paths: Sequence[str], num_windows: int = 256, batc
     stats = bundle.action_stats
     choice = sample_windows(paths, spec, num_windows, seed, stats, window_traces=window_traces)
     wins = list(choice.windows)
-    act = jax.jit(bundle.act)
-    video = jax.jit(bundle.predict_video) if bundle.predict_video is not None else None
+    act = runtime.jit_model(bundle.act)
+    video = runtime.jit_model(bundle.predict_video) if bundle.predict_video is not None else None
     key = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
     preds, targets, masks = [], [], []
     fut_pred, fut_true, fut_mask = [], [], []

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from sva_jax import runtime
 from sva_jax.data import loader, traces
 from sva_jax.eval import harness, outputs
 from sva_jax.eval.config import EvalConfig
@@ -310,7 +311,7 @@ class SteerService:
         if bundle is None or bundle.predict_video is None:
             return None
         if self._predict is None:
-            self._predict = jax.jit(bundle.predict_video)
+            self._predict = runtime.jit_model(bundle.predict_video)
         h, w = self.image_hw
         with self._render_lock:
             frame, _ = self._start(ep)

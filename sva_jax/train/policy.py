@@ -22,6 +22,7 @@ import jax
 import numpy as np
 
 from sva_jax import config as config_lib
+from sva_jax import runtime
 from sva_jax.config import TrainConfig
 from sva_jax.data import windows
 from sva_jax.models import families
@@ -52,7 +53,7 @@ def batch_predictor(setup: families.Setup, with_video: bool) -> Callable:
     else:
         def predict(params, frozen, history, trace, lang, key):
             return family.act(setup, params, frozen, history, trace, lang, key), None
-    return jax.jit(predict)
+    return runtime.jit_model(predict)
 
 
 # --------------------------------------------------------------- policy.json

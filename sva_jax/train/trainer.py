@@ -25,6 +25,7 @@ import optax
 from tqdm import tqdm
 
 from sva_jax import config as config_lib
+from sva_jax import runtime
 from sva_jax.config import STAGES, TrainConfig
 from sva_jax.data import generate as generate_lib
 from sva_jax.data import hdf5, windows
@@ -187,9 +188,13 @@ def _frames(batch: dict) -> np.ndarray:
     return frames.reshape((-1,) + frames.shape[2:])
 
 
-@functools.partial(jax.jit, static_argnums=2)
 def reconstruct(params: Any, frames: Array, v: vae_lib.VAEConfig) -> Array:
-    return vae_lib.decode(params, vae_lib.encode(params, frames, v)[0], v)
+    return _reconstruct_program()(params, frames, v)
+
+
+@functools.cache
+def _reconstruct_program() -> Callable:
+    return runtime.jit_model(lambda p, x, v: vae_lib.decode(p, vae_lib.encode(p, x, v)[0], v), static_argnums=2)
 
 
 def vae_reconstructions(cfg: TrainConfig, ema: Any, batch: dict) -> tuple[np.ndarray, Array, np.ndarray, Array]:
@@ -220,7 +225,7 @@ def vae_scores(frames: np.ndarray, recon: Array, trace: np.ndarray, trace_recon:
 
 
 def measure_latent_scale(cfg: TrainConfig, ema: Any, train_frames: np.ndarray) -> float:
-    mean, logvar = jax.jit(lambda p, x: vae_lib.encode(p, x, cfg.vae))(ema, train_frames)
+    mean, logvar = runtime.jit_model(lambda p, x: vae_lib.encode(p, x, cfg.vae))(ema, train_frames)
     return vae_lib.measure_latent_scale(vae_lib.sample(jax.random.PRNGKey(cfg.seed), mean, logvar))
 
 
@@ -300,7 +305,7 @@ def frame_latents(ctx: StageContext, program: programs.Program, frozen: Any) -> 
     hw = (cfg.data.image_size, cfg.data.image_size)
     vae_params = jax.device_get(frozen["vae"])
     key = latents_lib.fingerprint(vae_params, cfg.vae, hw)
-    encode = jax.jit(lambda p, x: jnp.concatenate(vae_lib.encode(p, images_to_float(x), cfg.vae), axis=-1))
+    encode = runtime.jit_model(lambda p, x: jnp.concatenate(vae_lib.encode(p, images_to_float(x), cfg.vae), axis=-1))
     paths = sorted({s.path for s in program.sources})
     tables = None
     if jax.process_index() == 0:  # one host writes the cache; the others read it once it exists
@@ -455,7 +460,7 @@ def _compile(run: _StageRun) -> None:
     """Compile the sharded step on the first batch; count its FLOPs."""
     mesh = run.ctx.mesh
     state_sh, frozen_sh = run.shardings
-    step_fn = jax.jit(run.train_step, in_shardings=(state_sh, frozen_sh, sharding.batch_sharding(mesh)),
+    step_fn = runtime.jit_model(run.train_step, in_shardings=(state_sh, frozen_sh, sharding.batch_sharding(mesh)),
                       out_shardings=(state_sh, sharding.replicated(mesh)), donate_argnums=(0,))
     run.first_batch = sharding.global_batch(run.program.model_inputs(next(run.loader)), mesh)
     t0 = time.perf_counter()
