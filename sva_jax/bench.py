@@ -31,7 +31,7 @@ import platform
 import re
 import sys
 import time
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -279,8 +279,7 @@ def _median_latency(fn, args, repeats: int) -> float:
     return float(np.median(times))
 
 
-@dataclasses.dataclass
-class StepInputs:
+class StepInputs(NamedTuple):
     """What one finetune step of a preset's model takes, on a random batch of the loader's shapes."""
 
     cfg: Any
@@ -338,10 +337,8 @@ def bench_models(b: ModelBench) -> dict:
     from sva_jax.train import policy as policy_lib
     from sva_jax.train import trainer
 
-    inputs = step_inputs(b)
-    cfg, program, key, frozen, batch, images = (inputs.cfg, inputs.program, inputs.key, inputs.frozen,
-                                                inputs.batch, inputs.images)
-    state, train_step, params, n = inputs.state, inputs.train_step, inputs.state["params"], cfg.finetune.batch_size
+    cfg, program, key, frozen, batch, images, state, train_step = step_inputs(b)
+    params, n = state["params"], cfg.finetune.batch_size
     flops = trainer.step_flops(train_step, state, frozen, batch)
     step = runtime.jit_model(train_step, donate_argnums=(0,))
     t = time.perf_counter()

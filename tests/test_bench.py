@@ -83,3 +83,22 @@ def test_profile_summary_of_a_real_cpu_trace_finds_the_matmul(tmp_path):
     assert prof["by_kind_ms"].get("matmul", 0) > 0
     with pytest.raises(FileNotFoundError, match="no perfetto_trace"):
         bench.summarize_trace(str(tmp_path / "empty"), steps=1)
+
+
+def test_step_compile_experiment_records_the_step_with_its_options(tmp_path, monkeypatch):
+    """experiments.step_compile at the tiny preset: the step as the trainer compiles it (the CPU's fusion
+    emitters back on for it), one row appended per run. (Its ``process_flags`` variant, the same step under
+    the process's flags alone, takes three times as long to compile: a benchmark, not run here.)"""
+    from experiments import step_compile
+
+    monkeypatch.setenv("SVA_JAX_CACHE", "0")  # what the experiment sets for itself, undone after the test
+    out = tmp_path / "compile.json"
+    out.write_text(json.dumps([{"earlier": "row"}]))
+    step_compile.main(["--preset", "tiny", "--models", "dp", "--batch-size", "2", "--variants", "model_options",
+                       "--out", str(out)])
+    rows = json.loads(out.read_text())
+    assert rows[0] == {"earlier": "row"} and len(rows) == 2  # appended to what was there
+    row = rows[1]
+    assert (row["model"], row["variant"], row["batch_size"]) == ("dp", "model_options", 2)
+    assert row["compiler_options"] == {"xla_cpu_use_fusion_emitters": True}
+    assert row["compile_s"] > 0 and row["loss"] > 0 and row["grad_norm"] > 0
