@@ -73,11 +73,13 @@ def model_compiler_options() -> dict | None:
     return {FUSION_EMITTERS: True} if off and jax.default_backend() == "cpu" else None
 
 
-def jit_model(fn, **kwargs):
-    """``jax.jit`` for a program of the networks alone (no MJX inside): :func:`model_compiler_options`."""
+def jit_model(fn, compiler_options: dict | None = None, **kwargs):
+    """``jax.jit`` for a program of the networks alone (no MJX inside): :func:`model_compiler_options`,
+    with ``compiler_options`` of the caller's own on top."""
     import jax
 
-    return jax.jit(fn, compiler_options=model_compiler_options(), **kwargs)
+    options = {**(model_compiler_options() or {}), **(compiler_options or {})}
+    return jax.jit(fn, compiler_options=options or None, **kwargs)
 
 
 def configure() -> None:

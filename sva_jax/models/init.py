@@ -4,8 +4,6 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
-import jax
-
 from sva_jax import runtime
 
 
@@ -16,5 +14,4 @@ def init_unoptimized(fn: Callable[..., Any], *args: Any) -> Any:
     CPU backend spends minutes on the random initializers (about 90 s for the
     VAE alone, 2.7 s without); initial values do not depend on the level.
     """
-    options = {"xla_backend_optimization_level": 0, **(runtime.model_compiler_options() or {})}
-    return jax.jit(fn, compiler_options=options)(*args)
+    return runtime.jit_model(fn, compiler_options={"xla_backend_optimization_level": 0})(*args)

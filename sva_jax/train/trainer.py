@@ -461,7 +461,7 @@ def _compile(run: _StageRun) -> None:
     mesh = run.ctx.mesh
     state_sh, frozen_sh = run.shardings
     step_fn = runtime.jit_model(run.train_step, in_shardings=(state_sh, frozen_sh, sharding.batch_sharding(mesh)),
-                      out_shardings=(state_sh, sharding.replicated(mesh)), donate_argnums=(0,))
+                                out_shardings=(state_sh, sharding.replicated(mesh)), donate_argnums=(0,))
     run.first_batch = sharding.global_batch(run.program.model_inputs(next(run.loader)), mesh)
     t0 = time.perf_counter()
     run.compiled = step_fn.lower(run.state, run.frozen, run.first_batch).compile()
