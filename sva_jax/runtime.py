@@ -82,6 +82,26 @@ def jit_model(fn, compiler_options: dict | None = None, **kwargs):
     return jax.jit(fn, compiler_options=options or None, **kwargs)
 
 
+def on_host():
+    """Context in which JAX's computations on uncommitted inputs run on this process's first CPU device.
+
+    For fresh parameters (``trainer``): XLA:GPU compiles an initializer as one kernel per tensor, 45-71 s for
+    a stage's on an H200 host (each stage's done.json ``prepare_s.init``), where the CPU compiles the same
+    program as one module (UVA's 96 M parameters in 16 s on a busy 2-core CPU); the state is then placed on
+    the devices once. On a CPU-only process this is the default device, and nothing changes.
+    """
+    import jax
+
+    return jax.default_device(host_device())
+
+
+def host_device():
+    """This process's first CPU device (:func:`on_host`)."""
+    import jax
+
+    return jax.local_devices(backend="cpu")[0]
+
+
 def configure() -> None:
     """Apply the settings above to this process (call before any JAX computation)."""
     if not _accelerator_plugin():

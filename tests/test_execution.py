@@ -292,6 +292,26 @@ def test_configure_leaves_xla_flags_alone_with_a_gpu_plugin(monkeypatch):
     assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/nonexistent --xla_cpu_use_fusion_emitters=false"
 
 
+def test_on_host_runs_fresh_computations_on_the_cpu_device_whatever_the_default():
+    """runtime.on_host (the trainer's fresh parameters): inside it, jitted and eager computations land on the
+    host's CPU device even where the process's default device is another one (a GPU on a GPU host; here a
+    second CPU device stands in for it)."""
+    code = ("import jax, jax.numpy as jnp\n"
+            "from sva_jax import runtime\n"
+            "d = jax.devices()\n"
+            "jax.config.update('jax_default_device', d[1])\n"
+            "a = jnp.zeros(3)\n"
+            "with runtime.on_host():\n"
+            "    k = jax.device_put(jax.random.PRNGKey(0), runtime.host_device())\n"
+            "    b = jax.jit(lambda k: jax.random.normal(k, (3,)))(k)\n"
+            "    c = jnp.ones(2) + 1\n"
+            "print(a.devices() == {d[1]}, b.devices() == {d[0]}, c.devices() == {d[0]}, runtime.host_device() == d[0])\n")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", SVA_JAX_CACHE="0", PYTHONPATH=REPO)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["True"] * 4, out.stdout
+
+
 def _session(env, *args, script="gpu_session.sh"):
     return subprocess.run(["bash", os.path.join(REPO, "experiments", script), *args], capture_output=True,
                           text=True, env=env, cwd=REPO, timeout=1500)

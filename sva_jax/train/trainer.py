@@ -406,7 +406,9 @@ def _prepare_stage(ctx: StageContext, stage: str) -> _StageRun:
     stage_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), STAGES.index(stage))
     sc = cfg.stage_config(stage)
     tx, lr = optim.optimizer(sc, cfg.optim), optim.schedule(sc, cfg.optim)
-    state = init_state(_initial_params(ctx, stage, program, jax.random.fold_in(stage_key, 10**6)), tx)
+    with runtime.on_host():  # fresh parameters and optimizer state built on the host, placed on the devices once
+        key = jax.device_put(jax.random.fold_in(stage_key, 10**6), runtime.host_device())
+        state = init_state(_initial_params(ctx, stage, program, key), tx)
     state_sh = sharding.state_sharding(state, mesh, cfg.fsdp)
     frozen_sh = sharding.state_sharding(frozen, mesh, False)
     state, frozen = jax.block_until_ready((jax.device_put(state, state_sh), jax.device_put(frozen, frozen_sh)))
