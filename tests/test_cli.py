@@ -1,5 +1,6 @@
 """The one way every command refuses its input: one ``error:`` line on stderr and an exit code."""
 
+import numpy as np
 import pytest
 
 from experiments import run as run_cli
@@ -55,6 +56,68 @@ def test_expert_sweep_refuses_a_table_of_other_states(tmp_path, capsys):
     assert exit_.value.code == 2
     assert capsys.readouterr().err == f"error: {out}: states: 10 there, --states 2 here\n"
     assert out.read_text() == '{"states": 10, "seed": 0, "scenes": {}}'  # nothing written
+
+
+@pytest.mark.parametrize("argv, names", [
+    (["--suite", "nope"], "--suite: unknown suite 'nope'"),
+    (["--states", "0"], "--states: must be >= 1"),
+    (["--sigmas", "0", "-0.1"], "--sigmas: must be >= 0"),
+    (["--holds", "0"], "--holds: must be >= 1"),
+])
+def test_action_noise_refuses_bad_flags_in_one_line(argv, names, capsys):
+    from experiments import action_noise
+
+    with pytest.raises(SystemExit) as exit_:
+        action_noise.main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_.value.code == 2 and len(err) == 1 and err[0].startswith("error: ") and names in err[0], err
+
+
+def test_action_noise_refuses_a_table_of_another_setup(tmp_path, capsys):
+    from experiments import action_noise
+
+    out = tmp_path / "noise.json"
+    text = '{"suite": "tiny", "states": 10, "seed": 0, "pose_only": false, "rows": {}}'
+    out.write_text(text)
+    with pytest.raises(SystemExit) as exit_:
+        action_noise.main(["--states", "2", "--out", str(out)])
+    assert exit_.value.code == 2
+    assert capsys.readouterr().err == f"error: {out}: states: 10 there, 2 here\n"
+    assert out.read_text() == text  # nothing written
+
+
+def test_action_noise_row_scores_the_injected_error_in_normalized_units_and_the_failed_joints():
+    """summarize: the MSE is over the steps the worlds acted, in ActionStats units (a dimension's half-range
+    is 1); success per task; a joint goal's failed worlds report where the joint ended."""
+    from types import SimpleNamespace
+
+    from experiments import action_noise
+    from sva_jax.data.windows import ActionStats
+    from sva_jax.sim import predicates
+
+    tasks = [SimpleNamespace(name="put"), SimpleNamespace(name="turn_off")]
+    ids = [0, 0, 1, 1]
+    clean = np.zeros((4, 3, 7), np.float32)
+    noisy = clean.copy()
+    noisy[:, :, 0] = 0.5  # raw 0.5 on a dimension whose half-range is 0.5: 1.0 normalized
+    noisy[:, 2, 0] = 9.0  # the third step is after every world was done: not counted
+    acted = np.array([[True, True, False]] * 4)
+    stats = ActionStats(minimum=np.full(7, -0.5), maximum=np.full(7, 0.5))
+    off = predicates.CODES["TurnOff"]
+    goal = SimpleNamespace(code=np.array([[1, 0], [1, 0], [off, 0], [off, 0]]),
+                           qpos_adr=np.array([[0, 0], [0, 0], [2, 0], [2, 0]]),
+                           params=np.array([[[0.0] * 4] * 2] * 2 + [[[0.15, 0, 0, 0]] * 2] * 2))
+    final = SimpleNamespace(success=np.array([True, False, True, False]), step=np.array([10, 300, 30, 300]),
+                            data=SimpleNamespace(qpos=np.array([[0, 0, 0.1], [0, 0, 0.2], [0, 0, 0.1], [0, 0, 0.4]])),
+                            task=SimpleNamespace(goal=goal))
+    row = action_noise.summarize(tasks, ids, final, clean, noisy, acted, stats)
+    assert row["action_mse"] == pytest.approx(1.0 / 7)
+    assert row["action_mse_per_dim"][0] == pytest.approx(1.0) and row["action_mse_per_dim"][1] == 0.0
+    assert row["success"]["successes"] == 2 and row["success"]["trials"] == 4
+    assert row["tasks"]["put"]["success"]["successes"] == 1 and row["tasks"]["put"]["mean_steps"] == 155.0
+    assert "failed_final_joint" not in row["tasks"]["put"]
+    assert row["tasks"]["turn_off"]["joint_threshold"] == pytest.approx(0.15)
+    assert row["tasks"]["turn_off"]["failed_final_joint"] == [0.4]  # the failed world only
 
 
 def test_check_deps_names_each_missing_dependency_and_fails_only_on_required_ones(tmp_path, capsys):
