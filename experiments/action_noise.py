@@ -90,8 +90,7 @@ def summarize(tasks, ids, final, clean, noisy, acted, stats) -> dict:
     acted = np.asarray(acted, bool)
     err = (stats.normalize(np.asarray(noisy)) - stats.normalize(np.asarray(clean)))[acted]
     ok, steps = np.asarray(final.success, bool), np.asarray(final.step)
-    code = np.asarray(final.task.goal.code)[:, 0]
-    joint = np.take_along_axis(np.asarray(final.data.qpos), np.asarray(final.task.goal.qpos_adr)[:, :1], 1)[:, 0]
+    joints = predicates.joint_values(final.task.goal, final.data.qpos)  # the tiny suite's goals: one atom each
     threshold = np.asarray(final.task.goal.params)[:, 0, 0]
     ids = np.asarray(ids)
     per_task = {}
@@ -99,9 +98,9 @@ def summarize(tasks, ids, final, clean, noisy, acted, stats) -> dict:
         w = ids == j
         rate = SuccessRate.from_counts(int(ok[w].sum()), int(w.sum()))
         entry = {"success": dataclasses.asdict(rate), "mean_steps": float(steps[w].mean())}
-        if code[w][0] in (predicates.CODES[p] for p in ("Open", "Close", "TurnOn", "TurnOff")):
+        if joints[np.flatnonzero(w)[0]]:
             entry["joint_threshold"] = float(threshold[w][0])
-            entry["failed_final_joint"] = [round(float(v), 3) for v in joint[w & ~ok]]
+            entry["failed_final_joint"] = [round(joints[b][0], 3) for b in np.flatnonzero(w & ~ok)]
         per_task[t.name] = entry
     overall = SuccessRate.from_counts(int(ok.sum()), len(ok))
     return {"action_mse": float(np.mean(err**2)), "action_mse_per_dim": np.mean(err**2, 0).round(5).tolist(),

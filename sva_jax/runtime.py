@@ -85,10 +85,11 @@ def jit_model(fn, compiler_options: dict | None = None, **kwargs):
 def on_host():
     """Context in which JAX's computations on uncommitted inputs run on this process's first CPU device.
 
-    For fresh parameters (``trainer``): XLA:GPU compiles an initializer as one kernel per tensor, 45-71 s for
-    a stage's on an H200 host (each stage's done.json ``prepare_s.init``), where the CPU compiles the same
-    program as one module (UVA's 96 M parameters in 16 s on a busy 2-core CPU); the state is then placed on
-    the devices once. On a CPU-only process this is the default device, and nothing changes.
+    For fresh parameters (``trainer``): on an H200 host a stage's initialization took 45-71 s (each stage's
+    done.json ``prepare_s.init``), most likely XLA:GPU compiling the initializer as about one kernel per
+    tensor; XLA:CPU compiles it as one module (UVA's 96 M parameters initialized in 16 s on a busy 2-core
+    CPU). The state is then placed on the devices once. On a CPU-only process this is the default device,
+    and nothing changes.
     """
     import jax
 

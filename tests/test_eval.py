@@ -108,6 +108,26 @@ def test_wilson_intervals_and_summary():
     assert m["trace_error"] == pytest.approx(2.0)
 
 
+def test_report_lists_where_the_failed_episodes_left_their_goal_joints():
+    from sva_jax.eval import outputs
+
+    mk = lambda task, ok, joints: harness.EpisodeResult(0, task, "", 0, 0, ok, 10, 300, 1.0, 1.0, 1.0,
+                                                        np.zeros((2, 2)), np.zeros((2, 2)), joints)
+    eps = [mk("turn_off", False, (0.4123,)), mk("turn_off", True, (0.1,)), mk("turn_off", False, (0.9,)),
+           mk("bowl", False, ()), mk("drawer", True, (0.12,))]
+    results = harness.EvalResults("dp", "tiny", (16, 16), 0.05, eps, {}, eval_metrics.summarize(eps),
+                                  {"worlds": 5, "control_steps": 50, "run_s": 1.0, "compile_s": 0.5,
+                                   "episodes_per_s": 5.0})
+    lines = outputs._report_md(results, results.metrics, {"policy": "dp", "trace_set": "held_out"}, []).splitlines()
+    listed = [x for x in lines if x.startswith("- turn_off:") or x.startswith("- bowl:") or x.startswith("- drawer:")]
+    assert listed == ["- turn_off: 0.412, 0.900"]  # failed episodes with a joint goal only
+    assert eps[0].to_json()["joint_values"] == [0.4123] and eps[3].to_json()["joint_values"] == []
+    quiet = harness.EvalResults("dp", "tiny", (16, 16), 0.05, eps[1:2], {}, eval_metrics.summarize(eps[1:2]),
+                                results.timing)
+    assert "left the goal's joint" not in outputs._report_md(quiet, quiet.metrics, {"policy": "dp",
+                                                                                   "trace_set": "x"}, [])
+
+
 def test_history_layout_renders_only_steps_a_history_can_use():
     g, ring, positions, offsets = harness._history_layout(WindowSpec(history=4, stride=4, chunk=16), 8)
     assert (g, ring) == (4, 4) and positions.tolist() == [0, 1, 2, 3] and offsets.tolist() == [12, 8, 4, 0]

@@ -124,6 +124,14 @@ def test_replayed_demo_succeeds_at_its_own_length_along_its_recorded_path(replay
         np.testing.assert_allclose(r.trace, d["ee_pixel"], atol=1e-6)  # same size: the trace is the whole track
         assert r.trace_error < 0.05, (r.trace_id, r.trace_error)
     assert results.metrics["success"]["overall"]["successes"] == len(results.episodes)
+    # The goal's joint at the end (metrics.json per episode): past its threshold in each drawer / knob task,
+    # none for the pick-and-place ones.
+    joint = {r.task: r.joint_values for r in results.episodes}
+    assert joint["put_the_black_bowl_on_the_plate"] == () and joint["put_the_cube_in_the_basket"] == ()
+    (opened,), (closed,) = joint["open_the_drawer_of_the_cabinet"], joint["close_the_drawer_of_the_cabinet"]
+    (on,), (off,) = joint["turn_on_the_stove"], joint["turn_off_the_stove"]
+    assert opened >= 0.10 and closed <= 0.02 and on >= 0.6 and off <= 0.15, joint
+    assert results.episodes[0].to_json()["joint_values"] == list(results.episodes[0].joint_values)
 
 
 @pytest.mark.slow

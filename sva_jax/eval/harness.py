@@ -43,6 +43,7 @@ from sva_jax.eval.config import EvalConfig
 from sva_jax.eval.episodes import Episode, EvalInputError
 from sva_jax.eval.policy import EvalPolicy, PlanInput, as_eval_policy
 from sva_jax.sim import env as env_lib
+from sva_jax.sim import predicates
 from sva_jax.sim.render import FrameRenderer, Poses
 from sva_jax.suite import get_suite, scenes
 from sva_jax.suite.task import Task
@@ -65,6 +66,7 @@ class EpisodeResult:
     trace_to_path: float  # mean distance of the trace to the executed path (coverage)
     path: np.ndarray  # (steps + 1, 2) executed EE pixels (camera.project of the EE), start included
     trace: np.ndarray  # (N, 2) steering trace pixels
+    joint_values: tuple[float, ...] = ()  # final value of each joint atom of the goal (predicates.joint_values)
 
     def to_json(self) -> dict:
         return {
@@ -72,6 +74,7 @@ class EpisodeResult:
             "repeat": self.repeat, "success": bool(self.success), "steps": int(self.steps),
             "max_steps": int(self.max_steps), "trace_error": self.trace_error,
             "path_to_trace": self.path_to_trace, "trace_to_path": self.trace_to_path,
+            "joint_values": [round(v, 4) for v in self.joint_values],
         }
 
 
@@ -287,6 +290,7 @@ class _SceneRollout:
     steps: np.ndarray  # (B,) control steps taken
     limits: np.ndarray  # (B,) step limits
     paths: list[np.ndarray]  # (steps + 1, 2) executed EE pixels, start included
+    joints: list[tuple[float, ...]]  # final values of the goal's joint atoms (predicates.joint_values)
     frames: dict[int, np.ndarray]  # episode index -> (steps + 1, H, W, 3) uint8
     compile_s: dict[str, float]  # per program: render, start, replan (seconds, cache hits included)
     replans: int
@@ -380,6 +384,7 @@ def _rollout_scene(policy: EvalPolicy, scene: _SceneInputs, cfg: EvalConfig) -> 
     return _SceneRollout(
         members=scene.members, success=np.asarray(out["success"], bool), steps=np.asarray(out["step"]),
         limits=limits, paths=[np.asarray(p, np.float32) for p in paths],
+        joints=predicates.joint_values(scene.task_batch.goal, jax.device_get(loop[0].data.qpos)),
         frames={scene.members[v]: np.stack(f) for v, f in video.items()},
         compile_s={"render": render_compile_s, "start": start_compile_s, "plan": plan_compile_s,
                    "execute": execute_compile_s}, replans=replans)
@@ -413,7 +418,8 @@ def _episode_results(episodes: Sequence[Episode], rollouts: Sequence[_SceneRollo
             index=i, task=e.task, trace_id=e.trace_id, seed=e.seed, repeat=e.repeat,
             success=bool(r.success[b]), steps=int(r.steps[b]), max_steps=int(r.limits[b]),
             trace_error=float(errors["trace_error"][i]), path_to_trace=float(errors["path_to_trace"][i]),
-            trace_to_path=float(errors["trace_to_path"][i]), path=paths[i], trace=trace_arrays[i]))
+            trace_to_path=float(errors["trace_to_path"][i]), joint_values=r.joints[b], path=paths[i],
+            trace=trace_arrays[i]))
     return results
 
 

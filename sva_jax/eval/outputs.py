@@ -193,6 +193,14 @@ def _report_md(results, metrics: dict, header: dict, videos: list[str]) -> str:
     lines += ["", f"Success (mean over tasks {metrics['success']['mean_over_tasks'] * 100:.1f} %) and trace following "
               f"(pixels at {results.image_hw[1]}x{results.image_hw[0]}; 0.5 x (path->trace + trace->path), both "
               "curves resampled by arc length):", ""] + rows
+    ended: dict[str, list[str]] = {}  # where a failed episode left its goal's joints
+    for e in results.episodes:
+        if e.joint_values and not e.success:
+            ended.setdefault(e.task, []).append(" / ".join(f"{v:.3f}" for v in e.joint_values))
+    if ended:
+        lines += ["", "Where the failed episodes left the goal's joint (a drawer's opening in m, a knob's angle in rad; "
+                  "metrics.json `joint_values` has every episode's):", ""]
+        lines += [f"- {task}: {', '.join(ended[task])}" for task in sorted(ended)]
     ol = metrics.get("open_loop")
     if ol:
         sel = ol.get("window_selection") or {}

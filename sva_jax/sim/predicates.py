@@ -23,6 +23,7 @@ Array = Any
 MAX_ATOMS = 4
 CODES = {"On": 1, "In": 2, "Open": 3, "Close": 4, "TurnOn": 5, "TurnOff": 6}
 ON_AREA = 7  # On a goal area (categories.TABLE_AREA): inside its box, resting on the table
+JOINT_CODES = (CODES["Open"], CODES["Close"], CODES["TurnOn"], CODES["TurnOff"])  # atoms on a fixture's joint
 
 ON_Z_TOLERANCE = (-0.015, 0.02)  # bottom of the object vs top of the support (m)
 SETTLED_SPEED = 0.15  # m/s: a placed object must be at rest, not falling through
@@ -103,6 +104,15 @@ def atom_values(goal: GoalArrays, data) -> Array:
         return values[code]
 
     return jax.vmap(one)(goal.code, goal.a_body, goal.a_dof, goal.b_body, goal.qpos_adr, goal.params)
+
+
+def joint_values(goal: GoalArrays, qpos: np.ndarray) -> list[tuple[float, ...]]:
+    """Host side, for a batch: each world's final values of its goal's joint atoms, in goal order (a
+    drawer's opening in m, a knob's angle in rad; compare with ``goal.params[..., 0]``, the threshold);
+    () for a goal without one. ``goal`` batched (B, G), ``qpos`` (B, nq)."""
+    code, adr, qpos = np.asarray(goal.code), np.asarray(goal.qpos_adr), np.asarray(qpos)
+    return [tuple(float(qpos[b, adr[b, g]]) for g in range(code.shape[1]) if code[b, g] in JOINT_CODES)
+            for b in range(code.shape[0])]
 
 
 def goal_satisfied(goal: GoalArrays, data) -> Array:
