@@ -21,8 +21,6 @@ finishes and a rerun skips the rows the file holds. On a CPU the package sets XL
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 import time
 from collections.abc import Sequence
 
@@ -126,16 +124,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     with cli.exits_on(KeyError, prefix="--suite: "):
         tasks = next(iter(scenes(get_suite(cfg.suite)).values()))
     setup = {"suite": cfg.suite, "states": cfg.states, "seed": cfg.seed, "pose_only": cfg.pose_only}
-    doc = {**setup, "device": jax.devices()[0].device_kind, "rows": {}}
-    if cfg.out and os.path.exists(cfg.out):
-        try:
-            with open(cfg.out) as f:
-                doc = json.load(f)
-        except (OSError, json.JSONDecodeError) as e:
-            cli.fail(f"{cfg.out}: not an action-noise JSON file ({e})")
-        for k, v in setup.items():
-            if doc.get(k) != v:
-                cli.fail(f"{cfg.out}: {k}: {doc.get(k)!r} there, {v!r} here")
+    doc = cli.resume_json(cfg.out, setup, "an action-noise JSON file") or {
+        **setup, "device": jax.devices()[0].device_kind, "rows": {}}
+    if all(_row_key(sigma, hold) in doc["rows"] for hold in cfg.holds for sigma in cfg.sigmas):
+        print(f"# every row is in {cfg.out} already", flush=True)
+        return
     env, ids, run = build(tasks, cfg.states, cfg.seed, cfg.pose_only)
     t0 = time.time()
     final, clean, noisy, acted = run(jnp.float32(0.0), jnp.int32(1), jnp.ones(7, jnp.float32))

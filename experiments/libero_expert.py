@@ -11,8 +11,6 @@ On a CPU the package sets XLA's CPU flag itself (``sva_jax.runtime``).
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 import time
 from collections.abc import Sequence
 
@@ -71,15 +69,8 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     with cli.exits_on(KeyError, prefix="--suites: "):
         suites = {suite: get_suite(suite) for suite in cfg.suites}
-    doc = {"states": cfg.states, "seed": 0, "device": jax.devices()[0].device_kind, "scenes": {}}
-    if cfg.out and os.path.exists(cfg.out):
-        try:
-            with open(cfg.out) as f:
-                doc = json.load(f)
-        except (OSError, json.JSONDecodeError) as e:
-            cli.fail(f"{cfg.out}: not a sweep's JSON file ({e})")
-        if doc.get("states") != cfg.states:
-            cli.fail(f"{cfg.out}: states: {doc.get('states')} there, --states {cfg.states} here")
+    doc = cli.resume_json(cfg.out, {"states": cfg.states}, "a sweep's JSON file") or {
+        "states": cfg.states, "seed": 0, "device": jax.devices()[0].device_kind, "scenes": {}}
     for suite, suite_tasks in suites.items():
         chosen = [t for t in suite_tasks if not cfg.tasks or t.name in cfg.tasks]
         for scene, tasks in scenes(chosen).items():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import re
 import sys
 from typing import Any, Iterator, NoReturn, Sequence
@@ -69,3 +70,22 @@ def exits_on(*errors: type[BaseException], code: int = 2, prefix: str = "") -> I
         yield
     except errors as err:
         fail(prefix + message(err), code)
+
+
+def resume_json(path: str | None, setup: dict, what: str) -> dict | None:
+    """The results file a rerun adds to: None where there is none yet; refused (one ``error:`` line naming the
+    file and the field, exit 2) where it is not JSON or was written for another ``setup`` (field -> value, each
+    field the flag of the same name)."""
+    import json
+
+    if not path or not os.path.exists(path):
+        return None
+    try:
+        with open(path) as f:
+            doc = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+        fail(f"{path}: not {what} ({e})")
+    for field, value in setup.items():
+        if doc.get(field) != value:
+            fail(f"{path}: {field}: {doc.get(field)} there, --{field.replace('_', '-')} {value} here")
+    return doc

@@ -82,8 +82,19 @@ def test_action_noise_refuses_a_table_of_another_setup(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_:
         action_noise.main(["--states", "2", "--out", str(out)])
     assert exit_.value.code == 2
-    assert capsys.readouterr().err == f"error: {out}: states: 10 there, 2 here\n"
+    assert capsys.readouterr().err == f"error: {out}: states: 10 there, --states 2 here\n"
     assert out.read_text() == text  # nothing written
+
+
+def test_action_noise_rerun_with_every_row_done_runs_nothing(tmp_path, capsys):
+    from experiments import action_noise
+
+    out = tmp_path / "noise.json"
+    text = ('{"suite": "tiny", "states": 1, "seed": 0, "pose_only": false, "rows": '
+            '{"sigma=0,hold=8": {}, "sigma=0.1,hold=8": {}}}')
+    out.write_text(text)
+    action_noise.main(["--states", "1", "--sigmas", "0", "0.1", "--holds", "8", "--out", str(out)])
+    assert "every row is in" in capsys.readouterr().out and out.read_text() == text
 
 
 def test_action_noise_row_scores_the_injected_error_in_normalized_units_and_the_failed_joints():
