@@ -43,7 +43,8 @@ def _row_key(sigma: float, hold: int) -> str:
 
 
 def build(tasks, states: int, seed: int, pose_only: bool):
-    """A compiled ``run(sigma, hold, half_range) -> (final state, clean actions (B, T, 7), noisy, acted (B, T))``."""
+    """(task index of each world, a compiled ``run(sigma, hold, half_range) -> (final state, clean actions
+    (B, T, 7), noisy, acted (B, T))``)."""
     import jax
     import jax.numpy as jnp
 
@@ -75,7 +76,7 @@ def build(tasks, states: int, seed: int, pose_only: bool):
                                                          jnp.arange(limit))
         return final, jnp.swapaxes(clean, 0, 1), jnp.swapaxes(noisy, 0, 1), jnp.swapaxes(acted, 0, 1)
 
-    return env, ids, run
+    return ids, run
 
 
 def summarize(tasks, ids, final, clean, noisy, acted, stats) -> dict:
@@ -129,14 +130,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     if all(_row_key(sigma, hold) in doc["rows"] for hold in cfg.holds for sigma in cfg.sigmas):
         print(f"# every row is in {cfg.out} already", flush=True)
         return
-    env, ids, run = build(tasks, cfg.states, cfg.seed, cfg.pose_only)
+    ids, run = build(tasks, cfg.states, cfg.seed, cfg.pose_only)
     t0 = time.time()
     final, clean, noisy, acted = run(jnp.float32(0.0), jnp.int32(1), jnp.ones(7, jnp.float32))
     acted_np = np.asarray(acted, bool)
     stats = ActionStats.compute([np.asarray(clean)[acted_np]])  # the expert's own noise-free actions
-    doc["half_range"] = (0.5 * (stats.maximum - stats.minimum)).round(5).tolist()
+    half_range = np.where(stats.maximum > stats.minimum, 0.5 * (stats.maximum - stats.minimum), 0.0)
+    doc["half_range"] = half_range.round(5).tolist()
     print(f"# compiled and ran the noise-free batch ({len(ids)} worlds) in {time.time() - t0:.0f} s", flush=True)
-    half = jnp.asarray(np.where(stats.maximum > stats.minimum, 0.5 * (stats.maximum - stats.minimum), 0.0), jnp.float32)
+    half = jnp.asarray(half_range, jnp.float32)
     for hold in cfg.holds:
         for sigma in cfg.sigmas:
             key = _row_key(sigma, hold)

@@ -25,11 +25,17 @@ def test_exits_on_lets_other_errors_through():
             1 / 0
 
 
-def test_experiment_runner_refuses_a_bad_flag_in_one_line(capsys):
+def _refused_in_one_line(main, argv, capsys) -> str:
+    """``main(argv)`` exits 2 with one ``error:`` line on stderr; that line."""
     with pytest.raises(SystemExit) as exit_:
-        run_cli.main(["--experiment", "nope"])
+        main(argv)
     err = capsys.readouterr().err.strip().splitlines()
-    assert exit_.value.code == 2 and len(err) == 1 and err[0].startswith("error: ") and "nope" in err[0], err
+    assert exit_.value.code == 2 and len(err) == 1 and err[0].startswith("error: "), err
+    return err[0]
+
+
+def test_experiment_runner_refuses_a_bad_flag_in_one_line(capsys):
+    assert "nope" in _refused_in_one_line(run_cli.main, ["--experiment", "nope"], capsys)
 
 
 @pytest.mark.parametrize("argv, names", [
@@ -40,22 +46,24 @@ def test_experiment_runner_refuses_a_bad_flag_in_one_line(capsys):
 def test_expert_sweep_refuses_bad_flags_in_one_line(argv, names, capsys):
     from experiments import libero_expert
 
+    assert names in _refused_in_one_line(libero_expert.main, argv, capsys)
+
+
+@pytest.mark.parametrize("module, argv, text", [
+    ("libero_expert", ["--suites", "tiny", "--states", "2"], '{"states": 10, "seed": 0, "scenes": {}}'),
+    ("action_noise", ["--states", "2"], '{"suite": "tiny", "states": 10, "seed": 0, "pose_only": false, "rows": {}}'),
+])
+def test_experiment_refuses_a_table_of_another_setup(module, argv, text, tmp_path, capsys):
+    """cli.resume_json: a results file written for other --states is refused by name, and nothing is written."""
+    import importlib
+
+    out = tmp_path / "table.json"
+    out.write_text(text)
     with pytest.raises(SystemExit) as exit_:
-        libero_expert.main(argv)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exit_.value.code == 2 and len(err) == 1 and err[0].startswith("error: ") and names in err[0], err
-
-
-def test_expert_sweep_refuses_a_table_of_other_states(tmp_path, capsys):
-    from experiments import libero_expert
-
-    out = tmp_path / "sweep.json"
-    out.write_text('{"states": 10, "seed": 0, "scenes": {}}')
-    with pytest.raises(SystemExit) as exit_:
-        libero_expert.main(["--suites", "tiny", "--states", "2", "--out", str(out)])
+        importlib.import_module(f"experiments.{module}").main([*argv, "--out", str(out)])
     assert exit_.value.code == 2
     assert capsys.readouterr().err == f"error: {out}: states: 10 there, --states 2 here\n"
-    assert out.read_text() == '{"states": 10, "seed": 0, "scenes": {}}'  # nothing written
+    assert out.read_text() == text  # nothing written
 
 
 @pytest.mark.parametrize("argv, names", [
@@ -67,23 +75,7 @@ def test_expert_sweep_refuses_a_table_of_other_states(tmp_path, capsys):
 def test_action_noise_refuses_bad_flags_in_one_line(argv, names, capsys):
     from experiments import action_noise
 
-    with pytest.raises(SystemExit) as exit_:
-        action_noise.main(argv)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exit_.value.code == 2 and len(err) == 1 and err[0].startswith("error: ") and names in err[0], err
-
-
-def test_action_noise_refuses_a_table_of_another_setup(tmp_path, capsys):
-    from experiments import action_noise
-
-    out = tmp_path / "noise.json"
-    text = '{"suite": "tiny", "states": 10, "seed": 0, "pose_only": false, "rows": {}}'
-    out.write_text(text)
-    with pytest.raises(SystemExit) as exit_:
-        action_noise.main(["--states", "2", "--out", str(out)])
-    assert exit_.value.code == 2
-    assert capsys.readouterr().err == f"error: {out}: states: 10 there, --states 2 here\n"
-    assert out.read_text() == text  # nothing written
+    assert names in _refused_in_one_line(action_noise.main, argv, capsys)
 
 
 def test_action_noise_rerun_with_every_row_done_runs_nothing(tmp_path, capsys):
