@@ -34,6 +34,9 @@ class Args:
 
 def main(argv: Sequence[str] | None = None) -> list:
     a = cli.parse(Args, argv, prog="python -m experiments.step_compile")
+    rows = cli.resume_json(a.out, {}, "a JSON list of step-compile rows") or []  # a rerun appends
+    if not isinstance(rows, list):
+        cli.fail(f"{a.out}: not a JSON list of step-compile rows (a {type(rows).__name__})")
     os.environ["SVA_JAX_CACHE"] = "0"
     from sva_jax import runtime
 
@@ -42,7 +45,6 @@ def main(argv: Sequence[str] | None = None) -> list:
 
     from sva_jax import bench
 
-    rows = json.load(open(a.out)) if a.out and os.path.exists(a.out) else []
     for model in a.models:
         for variant in a.variants:
             inputs = bench.step_inputs(bench.ModelBench(preset=a.preset, model=model, batch_size=a.batch_size,

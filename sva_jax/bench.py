@@ -101,6 +101,14 @@ def bench_sim(cfg: SimBench) -> dict:
     return results
 
 
+def contact_counts(data) -> dict:
+    """MJX's contacts in a batch of worlds: the fixed number of contact slots its collision pass fills every
+    step (what a scene's geometry costs) and how many of them touch (distance <= 0), per world on average."""
+    impl = getattr(data, "_impl", data)  # mujoco-mjx >= 3.3: the JAX implementation's fields
+    dist = np.asarray(impl.contact.dist)
+    return {"contact_slots": int(dist.shape[-1]), "contacts_touching": float((dist <= 0).sum(-1).mean())}
+
+
 def _bench_scene(cfg: SimBench, tasks, row: dict, save) -> None:
     """One scene's physics, render and expert numbers into ``row``; ``save()`` after each."""
     from sva_jax.sim import env as env_lib
@@ -131,9 +139,10 @@ def _bench_scene(cfg: SimBench, tasks, row: dict, save) -> None:
         compiled = run_steps.lower(state, actions).compile()
         t_compile = time.perf_counter() - t
         _, t_run = _timed(compiled, state, actions)
-        _, t_run = _timed(compiled, state, actions)  # second call: no first-call effects
+        final, t_run = _timed(compiled, state, actions)  # second call: no first-call effects
         sps = n * cfg.steps / t_run
-        row["physics"][str(n)] = {"steps_per_s": sps, "compile_s": t_compile, "reset_compile_and_run_s": t_reset}
+        row["physics"][str(n)] = {"steps_per_s": sps, "compile_s": t_compile, "reset_compile_and_run_s": t_reset,
+                                  **contact_counts(final.data)}
         print(f"physics batch {n:5d}: {sps:12,.0f} control steps/s  (compile {t_compile:.1f} s)", flush=True)
         save()
 

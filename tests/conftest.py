@@ -54,6 +54,15 @@ def exit_code(main, argv) -> int:
         return exit_.code
 
 
+def refused_in_one_line(main, argv, capsys) -> str:
+    """``main(argv)`` exits 2 (returned or raised) with one ``error:`` line on stderr; that line."""
+    capsys.readouterr()
+    code = exit_code(main, argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("error: "), (code, err)
+    return err[0]
+
+
 def truncated_dataset(path: str) -> bytes:
     """A LIBERO-schema file cut to half its length (as a crash or a failed copy leaves it); returns its bytes."""
     from sva_jax.data import hdf5

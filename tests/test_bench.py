@@ -2,9 +2,10 @@
 
 import json
 
+import numpy as np
 import pytest
 
-from conftest import exit_code
+from conftest import exit_code, refused_in_one_line
 from sva_jax import bench
 
 
@@ -18,8 +19,18 @@ def test_sim_bench_measures_each_chosen_scene_into_the_json(tmp_path):
     assert doc["suite"] == "tiny" and list(doc["scenes"]) == ["TINY_KITCHEN"]
     row = doc["scenes"]["TINY_KITCHEN"]
     assert row["tasks"] == 6 and row["physics"]["2"]["steps_per_s"] > 0
+    physics = row["physics"]["2"]
+    assert physics["contact_slots"] > 0 and 0 < physics["contacts_touching"] <= physics["contact_slots"]  # objects rest on the table
     assert row["render"]["frames_per_s"] > 0 and row["render"]["image_size"] == 16
     assert row["expert"] == {}  # --expert-episodes 0: no expert run
+
+
+def test_contact_counts_are_slots_and_touching_ones_per_world():
+    import types
+
+    contact = types.SimpleNamespace(dist=np.array([[-0.01, 0.0, 0.2, 0.5], [0.3, 0.1, -0.2, 0.4]]))
+    data = types.SimpleNamespace(_impl=types.SimpleNamespace(contact=contact))
+    assert bench.contact_counts(data) == {"contact_slots": 4, "contacts_touching": 1.5}
 
 
 @pytest.mark.parametrize("argv, names", [
@@ -29,9 +40,9 @@ def test_sim_bench_measures_each_chosen_scene_into_the_json(tmp_path):
     (["models", "--profile-steps", "-1"], "Error parsing ModelBench: --profile-steps must be >= 0"),
 ])
 def test_bench_refuses_bad_flags_in_one_line_before_compiling(argv, names, tmp_path, capsys):
-    assert exit_code(bench.main, argv + ["--out", str(tmp_path / "x.json")] if argv[0] == "sim" else argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith(f"error: {names}"), err
+    line = refused_in_one_line(bench.main, argv + ["--out", str(tmp_path / "x.json")] if argv[0] == "sim" else argv,
+                               capsys)
+    assert line.startswith(f"error: {names}"), line
     assert not (tmp_path / "x.json").exists()
 
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from conftest import refused_in_one_line
 from experiments import run as run_cli
 from sva_jax import cli
 
@@ -25,17 +26,8 @@ def test_exits_on_lets_other_errors_through():
             1 / 0
 
 
-def _refused_in_one_line(main, argv, capsys) -> str:
-    """``main(argv)`` exits 2 with one ``error:`` line on stderr; that line."""
-    with pytest.raises(SystemExit) as exit_:
-        main(argv)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exit_.value.code == 2 and len(err) == 1 and err[0].startswith("error: "), err
-    return err[0]
-
-
 def test_experiment_runner_refuses_a_bad_flag_in_one_line(capsys):
-    assert "nope" in _refused_in_one_line(run_cli.main, ["--experiment", "nope"], capsys)
+    assert "nope" in refused_in_one_line(run_cli.main, ["--experiment", "nope"], capsys)
 
 
 @pytest.mark.parametrize("argv, names", [
@@ -46,7 +38,7 @@ def test_experiment_runner_refuses_a_bad_flag_in_one_line(capsys):
 def test_expert_sweep_refuses_bad_flags_in_one_line(argv, names, capsys):
     from experiments import libero_expert
 
-    assert names in _refused_in_one_line(libero_expert.main, argv, capsys)
+    assert names in refused_in_one_line(libero_expert.main, argv, capsys)
 
 
 @pytest.mark.parametrize("module, argv, text", [
@@ -75,7 +67,7 @@ def test_experiment_refuses_a_table_of_another_setup(module, argv, text, tmp_pat
 def test_action_noise_refuses_bad_flags_in_one_line(argv, names, capsys):
     from experiments import action_noise
 
-    assert names in _refused_in_one_line(action_noise.main, argv, capsys)
+    assert names in refused_in_one_line(action_noise.main, argv, capsys)
 
 
 def test_action_noise_rerun_with_every_row_done_runs_nothing(tmp_path, capsys):
@@ -142,10 +134,8 @@ def test_check_deps_refuses_an_unreadable_pyproject_in_one_line(tmp_path, capsys
     from experiments import check_deps
 
     (tmp_path / "pyproject.toml").write_text("[project\n")
-    with pytest.raises(SystemExit) as exit_:
-        check_deps.main(["--pyproject", str(tmp_path / "pyproject.toml")])
-    err = capsys.readouterr().err.splitlines()
-    assert exit_.value.code == 2 and len(err) == 1 and "project.dependencies: cannot be read" in err[0], err
+    line = refused_in_one_line(check_deps.main, ["--pyproject", str(tmp_path / "pyproject.toml")], capsys)
+    assert "project.dependencies: cannot be read" in line, line
 
 
 def test_a_refused_command_prints_only_its_error_line():
@@ -161,3 +151,14 @@ def test_a_refused_command_prints_only_its_error_line():
     assert done.returncode == 2
     assert done.stdout == "", done.stdout
     assert done.stderr.strip().splitlines() == ["error: --valid (5) must be at least 1 and smaller than --demos (3)"]
+
+
+@pytest.mark.parametrize("text, names", [("{not json", "not a JSON list of step-compile rows"),
+                                         ('{"rows": []}', "not a JSON list of step-compile rows (a dict)")])
+def test_step_compile_refuses_a_results_file_it_cannot_append_to(text, names, tmp_path, capsys):
+    from experiments import step_compile
+
+    out = tmp_path / "step_compile.json"
+    out.write_text(text)
+    assert names in refused_in_one_line(step_compile.main, ["--preset", "tiny", "--out", str(out)], capsys)
+    assert out.read_text() == text  # refused before anything is compiled or written

@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import refused_in_one_line
 from matplotlib.container import BarContainer, ErrorbarContainer
 from test_experiments import fake_results
 
@@ -212,10 +213,8 @@ def test_bar_chart_has_a_bar_per_measured_variant(results, tmp_path, capsys):
     assert os.path.getsize(tmp_path / "steerability.png") > 10_000
     (tmp_path / "broken.json").write_text("{not json")
     for name, message in (("missing.json", "no such file"), ("broken.json", "not a JSON file")):
-        with pytest.raises(SystemExit) as exit_info:
-            plots.main([str(tmp_path / name)])
-        err = capsys.readouterr().err.splitlines()
-        assert exit_info.value.code == 2 and len(err) == 1 and err[0].startswith(f"error: {tmp_path / name}: {message}")
+        line = refused_in_one_line(plots.main, [str(tmp_path / name)], capsys)
+        assert line.startswith(f"error: {tmp_path / name}: {message}"), line
 
 
 def test_rollouts_cli_lays_out_evaluator_videos(tmp_path, capsys):

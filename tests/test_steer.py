@@ -18,6 +18,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+from conftest import refused_in_one_line
 
 from sva_jax.eval.episodes import parse_trace_json
 from sva_jax.steer import SteerConfig, SteerService
@@ -186,11 +187,7 @@ def test_predicted_frames_of_a_video_policy(served):
 
 def test_cli_bad_flags_print_one_error_line(capsys):
     for argv in (["--bogus", "3"], ["--port", "abc"], ["--port", "-5"]):
-        with pytest.raises(SystemExit) as exc:
-            steer_main.parse_args(argv)
-        assert exc.value.code == 2
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("error: "), err
+        refused_in_one_line(steer_main.parse_args, argv, capsys)
 
 
 # ----------------------------------------------------------------------------- the page in headless Chromium

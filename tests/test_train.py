@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import exit_code
+from conftest import exit_code, refused_in_one_line
 
 from sva_jax import bench, runtime
 from sva_jax import config as config_lib
@@ -209,9 +209,7 @@ def test_refused_input_leaves_no_run_folder(data_dir, tmp_path, capsys):
     bad.write_bytes(b"not hdf5")
     run_dir = tmp_path / "run"
     argv = ["--preset", "tiny", "--run-dir", str(run_dir), "--data.data-dir", data_dir, "--data.extra-video", str(bad)]
-    assert exit_code(train_main, argv) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: ") and str(bad) in err[0], err
+    assert str(bad) in refused_in_one_line(train_main, argv, capsys)
     assert not run_dir.exists()
 
 
@@ -309,10 +307,7 @@ def test_vae_traces_experiment_scores_lines_and_ends(full_run, tmp_path, capsys)
     (row,) = json.loads(out.read_text())
     assert row["vae_steps"] == cfg.vae_stage.steps and row["valid_traces"] == 4 and 0.0 <= row["line_iou"] <= 1.0
     assert (tmp_path / f"{os.path.basename(cfg.run_dir)}_vae_traces.png").exists()
-    capsys.readouterr()
-    assert exit_code(vae_traces.main, [str(tmp_path / "nothing")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: ") and "nothing" in err[0], err
+    assert "nothing" in refused_in_one_line(vae_traces.main, [str(tmp_path / "nothing")], capsys)
 
 
 @pytest.mark.parametrize("argv", [
@@ -322,13 +317,9 @@ def test_vae_traces_experiment_scores_lines_and_ends(full_run, tmp_path, capsys)
     ["--model", "gpt"], ["--preset", "huge"], ["--vae.trace-fraction", "1"],
 ])
 def test_cli_refuses_derived_and_conflicting_flags(argv, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        parse(argv)
-    assert exit_info.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: "), err
+    line = refused_in_one_line(parse, argv, capsys)
     if "--trace-mode" in argv:
-        assert "TrainConfig.trace_mode" in err[0]
+        assert "TrainConfig.trace_mode" in line
 
 
 def test_format_1_configs_upgrade():
@@ -631,9 +622,7 @@ def test_loader_bench_measures_the_stage_loader_now_and_as_before(data_dir, tmp_
                 "--warmup", "0", "--no-before", "--out", str(out)])
     doc = json.loads(out.read_text())
     assert doc["latent_cache"] and doc["frames_read"] is None and list(doc["variants"]) == ["now"]
-    capsys.readouterr()
-    assert exit_code(bench.main, ["loader", "--workers", "0"]) == 2
-    assert capsys.readouterr().err.strip().startswith("error: Error parsing LoaderBench: --batches must be")
-    assert exit_code(bench.main, ["loader", "--stage", "vae"]) == 2  # DP-Tr has no vae stage
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--stage vae: --model dp_tr trains only the stages ['finetune']" in err[0], err
+    line = refused_in_one_line(bench.main, ["loader", "--workers", "0"], capsys)
+    assert line.startswith("error: Error parsing LoaderBench: --batches must be"), line
+    line = refused_in_one_line(bench.main, ["loader", "--stage", "vae"], capsys)  # DP-Tr has no vae stage
+    assert "--stage vae: --model dp_tr trains only the stages ['finetune']" in line, line
