@@ -535,7 +535,7 @@ def bench_loader(b: LoaderBench) -> dict:
             results["epoch_windows"] = loader.epoch_size  # the training windows of the data
             for _ in range(b.warmup):
                 next(loader)
-            t, host, put = time.perf_counter(), 0.0, 0.0
+            host, put = 0.0, 0.0
             for _ in range(b.batches):
                 t0 = time.perf_counter()
                 inputs = program.model_inputs(next(loader))
