@@ -69,6 +69,9 @@ class DataConfig:
     trace_thickness: int | None = None  # trace line width in pixels (None: data.traces.default_thickness, 3 at 128)
     # a chunk's actions past its demo's end: "repeat" (the last delta again) or "hold" (stay still, gripper kept)
     action_pad: Literal["repeat", "hold"] = "repeat"
+    # the robot's own state at the current frame as a policy input, LIBERO's low-dimensional observation keys
+    # (sva_jax.data.windows.PROPRIO_KEYS), e.g. --data.proprio ee_pos gripper_states; (): images only (the paper)
+    proprio: tuple[Literal["ee_pos", "ee_ori", "gripper_states", "joint_states"], ...] = ()
     num_workers: int = 4  # loader threads
     prefetch: int = 4  # batches prepared ahead
 

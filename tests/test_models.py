@@ -473,3 +473,31 @@ def test_text_vector_file_round_trip(tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="bad.npz"):
         text_lib.load_text_vectors(tmp_path / "bad.npz")
+
+
+@pytest.mark.parametrize("family", ["sva", "dp"])
+def test_proprio_reaches_the_actions_and_is_required(family):
+    """--data.proprio: the robot's state (B, D) conditions SVA's tokens and DP's global condition; another state
+    gives other actions from the same noise, and a model built with it refuses a batch without it."""
+    if family == "sva":
+        cfg = sva_lib.SVAConfig.tiny(proprio_dim=5)
+        model = sva_lib.SVA(cfg)
+        params = jiggle(model.init(jax.random.PRNGKey(0)))  # the zero-initialized heads would hide any input
+        b = cfg.fake_batch(jax.random.PRNGKey(1), BATCH)
+        obs = (b["history"], b["trace"], None)
+    else:
+        cfg = dp_lib.DPConfig.tiny(cond_mode="lang", proprio_dim=5)
+        model = dp_lib.DiffusionPolicy(cfg)
+        params = model.init(jax.random.PRNGKey(0))
+        b = cfg.fake_batch(jax.random.PRNGKey(1), BATCH)
+        obs = (b["obs"], None, b["lang"])
+    assert b["proprio"].shape == (BATCH, 5)
+    predict = jit(model.predict_actions)
+    a = predict(params, *obs, jax.random.PRNGKey(3), b["proprio"])
+    assert max_abs(a - predict(params, *obs, jax.random.PRNGKey(3), -b["proprio"])) > 1e-3
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(predict(params, *obs, jax.random.PRNGKey(3), b["proprio"])))
+    with pytest.raises(ValueError, match="proprio"):
+        model.predict_actions(params, *obs, jax.random.PRNGKey(3))
+    loss_args = (jax.random.PRNGKey(2), sva_lib.MODE_POLICY) if family == "sva" else (jax.random.PRNGKey(2),)
+    with pytest.raises(ValueError, match="proprio"):
+        model.loss(params, {k: v for k, v in b.items() if k != "proprio"}, *loss_args)

@@ -9,6 +9,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import types
 
 import jax
 import jax.numpy as jnp
@@ -496,6 +497,43 @@ def test_a_registered_family_trains_through_the_cli_and_loads(data_dir, tmp_path
     assert actions.shape == (2, cfg.data.chunk, 7)
     moved = bundle.action_stats.normalize(actions) - 0.5  # one step of training moved the chunk off its init
     assert np.abs(moved).max() > 0 and np.abs(moved).max() < 0.1
+
+
+def test_a_policy_trained_with_proprio_reads_the_simulators_state_in_the_evaluator(data_dir, tmp_path, capsys):
+    """--data.proprio: DP trains on the files' obs keys (normalized, statistics in policy.json); the loaded
+    bundle takes them in environment units, refuses to act without them, and the evaluator's plan passes the
+    env state's keys in the window's order."""
+    from sva_jax.eval.policy import PlanInput, from_bundle
+
+    run_dir = str(tmp_path / "dp")
+    code = exit_code(train_main, ["--preset", "tiny", "--model", "dp", "--run-dir", run_dir, "--data.data-dir",
+                                  data_dir, "--data.proprio", "gripper_states", "ee_pos", "--finetune.steps", "2"])
+    assert code == 0, capsys.readouterr().err
+    summary = json.loads(capsys.readouterr().out)
+    assert np.isfinite(summary["stages"]["finetune"]["valid_action_mse"])
+    with open(policy.policy_json_path(run_dir)) as f:
+        saved = json.load(f)
+    assert saved["window"]["proprio"] == ["gripper_states", "ee_pos"] and len(saved["proprio_stats"]["min"]) == 5
+    bundle = policy.load_bundle(run_dir)
+    assert bundle.window.proprio == ("gripper_states", "ee_pos")
+    h, w = bundle.image_hw
+    b, hist = 2, bundle.window.history
+    rng = np.random.default_rng(0)
+    history = rng.uniform(-1, 1, (b, hist, h, w, 3)).astype(np.float32)
+    mask, lang = np.ones((b, hist), bool), bundle.embed_language(["a task"] * b)
+    obs = {"ee_pos": np.array([[0.1, 0.0, 1.0], [-0.1, 0.1, 0.9]], np.float32),
+           "gripper_states": np.array([[0.04, -0.04], [0.0, 0.0]], np.float32), "ee_ori": np.zeros((b, 3))}
+    proprio = np.concatenate([obs["gripper_states"], obs["ee_pos"]], axis=1)
+    act = runtime.jit_model(bundle.act)
+    key = jax.random.PRNGKey(0)
+    actions = np.asarray(act(history, mask, history[:, 0], lang, key, proprio=proprio))
+    assert actions.shape == (b, bundle.window.chunk, 7)
+    assert np.abs(actions - np.asarray(act(history, mask, history[:, 0], lang, key, proprio=proprio[::-1]))).max() > 0
+    with pytest.raises(ValueError, match=r"reads its proprio \['gripper_states', 'ee_pos'\]; none was given"):
+        bundle.act(history, mask, history[:, 0], lang, key)
+    state = types.SimpleNamespace(obs=obs)  # what the harness's plan reads: the env state's observation
+    _, planned = from_bundle(bundle).plan(None, (), PlanInput(state, history, mask, history[:, 0], lang), key)
+    np.testing.assert_allclose(np.asarray(planned), actions, rtol=1e-5, atol=1e-6)
 
 
 DATA_PARALLEL_SCRIPT = textwrap.dedent(

@@ -1,5 +1,6 @@
 """Training windows, action normalization, the actionless guarantee, and the batched loader."""
 
+import dataclasses
 import json
 
 import h5py
@@ -232,3 +233,43 @@ def test_throughput_measurement(robot):
     with loader.Loader([loader.Source(path)], batch_size=4, seed=0) as it:
         result = loader.measure_throughput(it, num_batches=3, warmup=1)
     assert result["windows"] == 12 and result["windows_per_s"] > 0
+
+
+def test_proprio_is_the_current_steps_state_normalized_over_the_train_split(robot, tmp_path):
+    path, episodes = robot
+    spec = windows.WindowSpec(history=2, future=2, stride=2, chunk=8, proprio=("gripper_states", "ee_pos"))
+    assert spec.proprio_dim == 5 and windows.WindowSpec().proprio_dim == 0
+    with hdf5.read_dataset(path) as ds:
+        raw = windows.cut_window(ds, "demo_1", 7, spec, rng=[0])
+        # the keys in the spec's order, at the anchor step (the current frame), in the file's units
+        np.testing.assert_allclose(raw.proprio, np.concatenate([episodes[1].gripper_states[7], episodes[1].ee_pos[7]]),
+                                   rtol=1e-6)
+        stats = windows.proprio_stats([ds], spec.proprio, split="train")
+        train = np.concatenate([np.concatenate([e.gripper_states, e.ee_pos], 1) for e in episodes[:-1]])
+        np.testing.assert_allclose(stats.minimum, train.min(0), rtol=1e-6)
+        np.testing.assert_allclose(stats.maximum, train.max(0), rtol=1e-6)
+        normed = windows.cut_window(ds, "demo_1", 7, spec, rng=[0], proprio_stats=stats)
+        np.testing.assert_allclose(stats.unnormalize(normed.proprio), raw.proprio, rtol=1e-5, atol=1e-6)
+        assert np.abs(normed.proprio).max() <= 1.0 + 1e-6  # a train demo's state lies inside the train range
+    with loader.Loader([loader.Source(path)], spec, batch_size=3, prefetch=0) as ld:  # stats from the train split
+        batch = ld.batch_at({"epoch": 0, "position": 0})
+        np.testing.assert_allclose(ld.proprio_stats.maximum, stats.maximum)
+    assert batch["proprio"].shape == (3, 5) and batch["proprio"].dtype == np.float32
+    with loader.Loader([loader.Source(path)], dataclasses.replace(spec, proprio=()), batch_size=3, prefetch=0) as ld:
+        assert "proprio" not in ld.batch_at({"epoch": 0, "position": 0}) and ld.proprio_stats is None
+    with pytest.raises(ValueError, match="proprio must be distinct keys of"):
+        windows.WindowSpec(proprio=("ee_pos", "qvel"))
+
+
+def test_proprio_of_a_file_without_the_key_is_refused_by_name_and_video_gets_zeros(tmp_path):
+    ep = hdf5.synthetic_episode(20, HW)
+    ep.gripper_states = None
+    path = str(tmp_path / "no_gripper.hdf5")
+    hdf5.write_episodes(path, [ep], hdf5.DatasetAttrs("a task", "a_task"))
+    spec = windows.WindowSpec(history=2, future=2, stride=2, chunk=8, proprio=("ee_pos", "gripper_states"))
+    with hdf5.read_dataset(path) as ds:
+        with pytest.raises(ValueError, match=r"no_gripper.hdf5: data/demo_0/obs/gripper_states: missing"):
+            windows.cut_window(ds, "demo_0", 4, spec, rng=[0])
+    video = _poisoned_actionless_file(tmp_path / "video.hdf5")
+    with hdf5.read_dataset(video) as ds:  # another embodiment's video has no robot state: the middle of the range
+        np.testing.assert_array_equal(windows.cut_window(ds, "demo_0", 4, spec, rng=[0]).proprio, np.zeros(5))

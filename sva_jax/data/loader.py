@@ -72,7 +72,8 @@ class Loader:
     future_mask (B,h), action_mask (B,chunk), has_actions (B,) bool;
     actions (B,chunk,7) float32 (normalized with ``action_stats``; exactly 0
     for actionless sources); language_id (B,) int32 into ``languages``;
-    source_id (B,) int32 into ``sources``; t (B,) and trace_span (B,2) int32.
+    source_id (B,) int32 into ``sources``; t (B,) and trace_span (B,2) int32; with ``spec.proprio``,
+    proprio (B, D) float32 (normalized with ``proprio_stats``, computed from the train split when not given).
     ``frames_read`` = (k, m): history holds only the last k frames and future the first m
     (:func:`windows.cut_window`); the same windows otherwise.
     """
@@ -90,6 +91,7 @@ class Loader:
         load_images: bool = False,
         frame_latents: Sequence[dict | None] | None = None,
         frames_read: tuple[int, int] | None = None,
+        proprio_stats: windows.ActionStats | None = None,
     ):
         if not sources:
             raise ValueError("Loader needs at least one source")
@@ -110,12 +112,13 @@ class Loader:
                     hdf5.read_dataset(s.path, load_images=load_images, flip_vertical=s.flip_vertical,
                                       actionless=s.actionless)
                 )
-            self._setup(seed, action_stats, num_workers)
+            self._setup(seed, action_stats, num_workers, proprio_stats)
         except BaseException:
             self.close()
             raise
 
-    def _setup(self, seed: int, action_stats: windows.ActionStats | None, num_workers: int) -> None:
+    def _setup(self, seed: int, action_stats: windows.ActionStats | None, num_workers: int,
+               proprio_stats: windows.ActionStats | None = None) -> None:
         sizes = {self.spec.image_hw or d.info.image_hw for d in self._datasets}
         if len(sizes) > 1:
             listing = ", ".join(f"{d.info.path}: {d.info.image_hw}" for d in self._datasets)
@@ -125,6 +128,9 @@ class Loader:
         if action_stats is None and has_robot:
             action_stats = windows.ActionStats.from_datasets(self._datasets, split="train")
         self.action_stats = action_stats
+        if proprio_stats is None and has_robot and self.spec.proprio:
+            proprio_stats = windows.proprio_stats(self._datasets, self.spec.proprio, split="train")
+        self.proprio_stats = proprio_stats
         self.languages = hdf5.languages(self._datasets)
         self._language_id = [self.languages.index(d.info.language) for d in self._datasets]
 
@@ -191,7 +197,7 @@ class Loader:
         rng = np.random.default_rng([self.seed, epoch, position, 1])
         window = windows.cut_window(
             self._datasets[source_id], self._demo_names[source_id][demo_index], int(t), self.spec, rng,
-            self.action_stats, self.frame_latents[source_id], self.frames_read,
+            self.action_stats, self.frame_latents[source_id], self.frames_read, self.proprio_stats,
         )
         return source_id, window
 
@@ -220,6 +226,8 @@ class Loader:
             "t": np.array([w.t for w in ws], np.int32),
             "trace_span": np.array([w.trace_span for w in ws], np.int32),
         }
+        if self.spec.proprio:
+            batch["proprio"] = np.stack([w.proprio for w in ws]).astype(np.float32)
         if self.float_images:
             for key in ("history", "future", "trace"):
                 if batch[key].dtype == np.uint8:  # cached latents are floats already

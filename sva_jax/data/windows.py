@@ -19,6 +19,14 @@ Action normalization is defined here and nowhere else: :class:`ActionStats`
 (per-dimension min / max over the training split -> [-1, 1]), saved as JSON
 next to the dataset and with checkpoints.
 
+With ``WindowSpec.proprio`` (LIBERO's low-dimensional observation keys,
+:data:`PROPRIO_KEYS`), a window also carries the robot's own state at the
+current step, ``proprio`` (the keys' values concatenated, in the file's
+units), normalized like actions by min / max over the training split
+(:func:`proprio_stats`, an :class:`ActionStats` of that width) when the
+caller gives the statistics. The evaluator reads the same keys from the
+simulator's observation (``sim.env``), so training and evaluation agree.
+
 Windows of an actionless dataset carry zero actions, an all-False
 ``action_mask`` and ``has_actions=False``, and are cut without touching the
 file's ``actions`` key (the reader never loads it either).
@@ -43,6 +51,9 @@ STATS_FORMAT = "sva_jax.action_stats/1"
 
 
 ACTION_PADS = ("repeat", "hold")
+# LIBERO's low-dimensional observations (obs/<key> in the files, State.obs[<key>] in the simulator) a policy may
+# be given as its own state, and their widths
+PROPRIO_KEYS = {"ee_pos": 3, "ee_ori": 3, "gripper_states": 2, "joint_states": 7}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,6 +70,7 @@ class WindowSpec:
     pad_start: bool = True  # anchors whose history starts before step 0 (first frame repeats)
     pad_end: bool = True  # anchors whose future / chunk runs past the end (last frame repeats)
     action_pad: str = "repeat"  # actions past the end: "repeat" (the last one) or "hold" (stay still, gripper kept)
+    proprio: tuple[str, ...] = ()  # PROPRIO_KEYS given to the policy at the current step, in this order (): none
 
     def __post_init__(self):
         if min(self.history, self.future, self.stride, self.chunk) < 1:
@@ -69,6 +81,14 @@ class WindowSpec:
             raise ValueError(f"trace_thickness must be >= 1 pixel (or None), got {self.trace_thickness}")
         if self.action_pad not in ACTION_PADS:
             raise ValueError(f"action_pad must be one of {ACTION_PADS}, got {self.action_pad!r}")
+        bad = [k for k in self.proprio if k not in PROPRIO_KEYS]
+        if bad or len(set(self.proprio)) != len(self.proprio):
+            raise ValueError(f"proprio must be distinct keys of {tuple(PROPRIO_KEYS)}, got {list(self.proprio)}")
+
+    @property
+    def proprio_dim(self) -> int:
+        """Width of a window's ``proprio`` vector (0: none)."""
+        return sum(PROPRIO_KEYS[k] for k in self.proprio)
 
 
 def anchors(num_steps: int, spec: WindowSpec) -> np.ndarray:
@@ -191,6 +211,25 @@ class ActionStats:
         return cls.from_json(data, source=name)
 
 
+def proprio_arrays(record: "hdf5.Demo", keys: Sequence[str], source: str) -> np.ndarray:
+    """(T, D) float32: ``keys`` of one demo's observations side by side; a missing key is named."""
+    parts = []
+    for key in keys:
+        value = getattr(record, key)
+        if value is None:
+            raise ValueError(f"{source}: data/{record.name}/obs/{key}: missing (the policy's proprio reads it)")
+        parts.append(np.asarray(value, np.float32).reshape(record.num_samples, PROPRIO_KEYS[key]))
+    return np.concatenate(parts, axis=1) if parts else np.zeros((record.num_samples, 0), np.float32)
+
+
+def proprio_stats(datasets: Sequence[hdf5.Dataset], keys: Sequence[str], split: str = "train") -> ActionStats:
+    """Min / max of the ``keys`` over the ``split`` demos of the robot datasets (the policy's own state)."""
+    robot = [d for d in datasets if not d.info.actionless]
+    if not robot:
+        raise ValueError("no robot (non-actionless) dataset to compute proprio statistics from")
+    return ActionStats.compute(proprio_arrays(d.demos[n], keys, d.info.path) for d in robot for n in d.split(split))
+
+
 def stats_path(dataset_path: str | os.PathLike) -> str:
     """Where a dataset's action statistics live: 'x/libero.hdf5' -> 'x/libero.action_stats.json'."""
     return os.path.splitext(os.fspath(dataset_path))[0] + ".action_stats.json"
@@ -211,6 +250,8 @@ class Window:
     action_mask: np.ndarray  # (chunk,) bool, False past the episode end and for actionless data
     trace: np.ndarray  # (H, W, 3) uint8 trace image
     trace_span: tuple[int, int]  # inclusive control-step span of the trace
+    proprio: np.ndarray  # (D,) float32: spec.proprio's keys at step t (normalized when stats were given); zeros
+    # for actionless data; (0,) without keys
     language: str
     has_actions: bool
     demo: str
@@ -233,6 +274,7 @@ def cut_window(
     action_stats: ActionStats | None = None,
     frame_latents: dict[str, np.ndarray] | None = None,
     frames_read: tuple[int, int] | None = None,
+    proprio_stats: ActionStats | None = None,
 ) -> Window:
     """The window of ``demo`` anchored at step ``t``; ``rng`` (see traces.make_rng) draws the trace span.
 
@@ -240,6 +282,7 @@ def cut_window(
     are taken from it instead of the file's images (same indices, same clamping). ``frames_read`` =
     (k, m): only the last k >= 1 history frames and the first m future frames are read (with their masks),
     for a model that looks at no others; the anchor, trace span and actions are the full window's.
+    ``proprio_stats``: normalize the window's proprio vector with them (else it is in the file's units).
     """
     info = dataset.info
     record = dataset.demos[demo]
@@ -272,6 +315,12 @@ def cut_window(
         if action_stats is not None:
             actions = action_stats.normalize(actions)
         actions = np.asarray(actions, np.float32)
+    if spec.proprio and not info.actionless:
+        proprio = proprio_arrays(record, spec.proprio, info.path)[t]
+        if proprio_stats is not None:
+            proprio = np.asarray(proprio_stats.normalize(proprio), np.float32)
+    else:  # no keys, or video without a robot state (another embodiment): zeros, the middle of the range
+        proprio = np.zeros((spec.proprio_dim,), np.float32)
     return Window(
         history=frames[: len(hist)],
         history_mask=hist_ok,
@@ -281,6 +330,7 @@ def cut_window(
         action_mask=action_mask,
         trace=trace,
         trace_span=(start, end),
+        proprio=proprio,
         language=info.language,
         has_actions=not info.actionless,
         demo=demo,

@@ -200,14 +200,15 @@ def open_loop_metrics(bundle, paths: Sequence[str], num_windows: int = 256, batc
         trace = loader.images_to_float(np.stack([w.trace for w in batch]))
         lang = np.asarray(bundle.embed_language([w.language for w in batch]), np.float32)
         k_act, k_vid = jax.random.split(jax.random.fold_in(key, b))
-        pred = np.asarray(act(history, hmask, trace, lang, k_act), np.float32)[:real]
+        extra = {"proprio": np.stack([w.proprio for w in batch])} if spec.proprio else {}  # environment units
+        pred = np.asarray(act(history, hmask, trace, lang, k_act, **extra), np.float32)[:real]
         if pred.shape[1:] != (spec.chunk, 7):
             raise ValueError(f"bundle.act returned {pred.shape[1:]} per window, expected ({spec.chunk}, 7)")
         preds.append(np.asarray(stats.normalize(pred), np.float32))
         targets.append(np.stack([w.actions for w in batch[:real]]))
         masks.append(np.stack([w.action_mask for w in batch[:real]]))
         if video is not None:
-            future, _ = video(history, hmask, trace, lang, k_vid)
+            future, _ = video(history, hmask, trace, lang, k_vid, **extra)
             fut_pred.append(loader.images_to_unit(np.asarray(future)[:real]))
             fut_true.append(np.stack([w.future for w in batch[:real]]).astype(np.float32) / 255.0)
             fut_mask.append(np.stack([w.future_mask for w in batch[:real]]))

@@ -42,6 +42,16 @@ class PlanInput:
     trace: Array  # (B, H, W, 3) float32 in [-1, 1]
     lang: Array  # (B, D) float32
 
+    def proprio(self, keys) -> Array | None:
+        """The robot's own state as a policy trained with ``window.proprio`` = ``keys`` reads it (None without)."""
+        return observed_proprio(self.state.obs, keys) if keys else None
+
+
+def observed_proprio(obs: dict, keys: Sequence[str]) -> Array:
+    """(B, D): ``keys`` of a batch of the env's observations side by side (``window.proprio``'s order), in
+    environment units; the files hold the same values under the same names (``sim.env.observe``)."""
+    return jnp.concatenate([jnp.reshape(obs[k], (jnp.shape(obs[k])[0], -1)) for k in keys], axis=-1)
+
 
 @dataclasses.dataclass(frozen=True)
 class EvalPolicy:
@@ -66,8 +76,11 @@ def from_bundle(bundle) -> EvalPolicy:
     if bundle.window.image_hw is None:
         raise ValueError(f"bundle {bundle.name!r}: window.image_hw is not set; a trained bundle must fix it")
 
+    keys = bundle.window.proprio
+
     def plan(env, carry, obs: PlanInput, key):
-        return carry, bundle.act(obs.history, obs.history_mask, obs.trace, obs.lang, key)
+        extra = {"proprio": obs.proprio(keys)} if keys else {}  # only a policy trained with it takes it
+        return carry, bundle.act(obs.history, obs.history_mask, obs.trace, obs.lang, key, **extra)
 
     return EvalPolicy(
         name=bundle.name, window=bundle.window, uses_trace=bundle.uses_trace,

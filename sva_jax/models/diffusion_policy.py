@@ -25,6 +25,8 @@ obs          (B, n_obs_steps, H, W, 3)       last frames in [-1, 1], current las
 actions      (B, horizon, action_dim)        chunk starting at the current frame
 lang         (B, text_dim)                   text vector (cond_mode "lang")
 trace        (B, H, W, 3)                    trace image in [-1, 1] (cond_mode "trace")
+proprio      (B, proprio_dim)                the robot's own state, normalized (proprio_dim > 0), appended
+                                             to the global condition as Diffusion Policy does its low-dim obs
 ===========  ==============================  ==================================
 
 Departure from DP: the action chunk starts at the current frame (as in UVA /
@@ -66,6 +68,7 @@ class DPConfig:
     horizon: Derived[int] = 16  # actions predicted per step (must divide by 2 ** (len(down_dims) - 1))
     action_dim: Derived[int] = 7
     text_dim: Derived[int] = 512  # size of batch["lang"]
+    proprio_dim: Derived[int] = 0  # width of batch["proprio"] (--data.proprio); 0: no proprio input
     resnet_widths: tuple[int, ...] = (64, 128, 256, 512)  # ResNet-18 stage widths
     resnet_blocks: tuple[int, ...] = (2, 2, 2, 2)  # basic blocks per stage (ResNet-18)
     norm_group_size: int = 16  # GroupNorm groups = channels // norm_group_size
@@ -125,6 +128,8 @@ class DPConfig:
             out["lang"] = lang / jnp.linalg.norm(lang, axis=-1, keepdims=True)
         if self.cond_mode == "trace":
             out["trace"] = smooth(ks[3], (batch,))
+        if self.proprio_dim:
+            out["proprio"] = jax.random.uniform(jax.random.fold_in(key, 4), (batch, self.proprio_dim), minval=-1, maxval=1)
         return out
 
 
@@ -258,8 +263,8 @@ class DPNet(nn.Module):
             self.trace_encoder = ResNetEncoder(c)
         self.unet = ConditionalUnet1D(c)
 
-    def global_cond(self, obs: Array, trace: Array | None, lang: Array | None) -> Array:
-        """Cropped obs (B, n_obs, h, w, 3) [+ cropped trace (B, h, w, 3)] [+ lang] -> (B, G)."""
+    def global_cond(self, obs: Array, trace: Array | None, lang: Array | None, proprio: Array | None = None) -> Array:
+        """Cropped obs (B, n_obs, h, w, 3) [+ cropped trace (B, h, w, 3)] [+ lang] [+ proprio] -> (B, G)."""
         c = self.cfg
         b, n = obs.shape[:2]
         frames = obs
@@ -270,13 +275,15 @@ class DPNet(nn.Module):
             feats.append(self.lang_proj(lang))
         if c.cond_mode == "trace" and c.trace_fusion == "encoder":
             feats.append(self.trace_encoder(trace))
+        if c.proprio_dim:
+            feats.append(proprio.astype(feats[0].dtype))
         return jnp.concatenate(feats, axis=-1)
 
     def eps(self, x_t: Array, t: Array, cond: Array) -> Array:
         return self.unet(x_t, t, cond)
 
-    def __call__(self, obs, trace, lang, actions):
-        cond = self.global_cond(obs, trace, lang)
+    def __call__(self, obs, trace, lang, actions, proprio=None):
+        cond = self.global_cond(obs, trace, lang, proprio)
         return self.eps(actions, jnp.zeros((actions.shape[0],), jnp.int32), cond)
 
 
@@ -315,11 +322,11 @@ class DiffusionPolicy:
             k_params, k_batch = jax.random.split(key)
             b = self.cfg.fake_batch(k_batch, 1)
             obs, trace = self._crop(b["obs"], b.get("trace"), None)
-            return self.net.init(k_params, obs, trace, b.get("lang"), b["actions"])
+            return self.net.init(k_params, obs, trace, b.get("lang"), b["actions"], b.get("proprio"))
 
         return init_unoptimized(fn, key)
 
-    def _check(self, obs: Array, trace: Array | None, lang: Array | None) -> None:
+    def _check(self, obs: Array, trace: Array | None, lang: Array | None, proprio: Array | None = None) -> None:
         c = self.cfg
         want = (c.n_obs_steps, c.image_size, c.image_size, 3)
         if obs.ndim != 5 or tuple(obs.shape[1:]) != want:
@@ -330,6 +337,9 @@ class DiffusionPolicy:
         if c.cond_mode == "lang" and (lang is None or lang.shape[-1] != c.text_dim):
             got = None if lang is None else tuple(lang.shape)
             raise ValueError(f"DiffusionPolicy: 'lang' has shape {got}, expected (B, {c.text_dim})")
+        if c.proprio_dim and (proprio is None or tuple(proprio.shape) != (obs.shape[0], c.proprio_dim)):
+            got = None if proprio is None else tuple(proprio.shape)
+            raise ValueError(f"DiffusionPolicy: 'proprio' has shape {got}, expected (B, {c.proprio_dim})")
 
     def _crop(self, obs, trace, key):
         if self.cfg.cond_mode != "trace":
@@ -340,26 +350,28 @@ class DiffusionPolicy:
     def loss(self, params: Any, batch: dict[str, Array], key: Array) -> tuple[Array, dict[str, Array]]:
         """Epsilon MSE over the action chunk, with random-crop augmentation."""
         c = self.cfg
-        obs, trace, lang = batch["obs"], batch.get("trace"), batch.get("lang")
-        self._check(obs, trace, lang)
+        obs, trace, lang, proprio = batch["obs"], batch.get("trace"), batch.get("lang"), batch.get("proprio")
+        self._check(obs, trace, lang, proprio)
         actions = batch["actions"]
         if tuple(actions.shape[1:]) != (c.horizon, c.action_dim):
             want = f"(B, {c.horizon}, {c.action_dim})"
             raise ValueError(f"DiffusionPolicy: 'actions' has shape {tuple(actions.shape)}, expected {want}")
         k_crop, k_diff = jax.random.split(key)
         obs, trace = self._crop(obs, trace, k_crop)
-        cond = self.net.apply(params, obs, trace, lang, method=DPNet.global_cond)
+        cond = self.net.apply(params, obs, trace, lang, proprio, method=DPNet.global_cond)
         eps = lambda x, t, cc: self.net.apply(params, x, t, cc, method=DPNet.eps)  # noqa: E731
         loss = jnp.mean(diffusion.epsilon_loss(eps, actions, cond, k_diff, c.diffusion))
         return loss, {"loss": loss}
 
     def predict_actions(
-        self, params: Any, obs: Array, trace: Array | None, lang: Array | None, key: Array
+        self, params: Any, obs: Array, trace: Array | None, lang: Array | None, key: Array,
+        proprio: Array | None = None,
     ) -> Array:
-        """obs (B, n_obs, H, W, 3), trace (B, H, W, 3) or None, lang (B, text_dim) or None -> (B, horizon, A)."""
+        """obs (B, n_obs, H, W, 3), trace (B, H, W, 3) or None, lang (B, text_dim) or None, proprio
+        (B, proprio_dim) when the model has it -> (B, horizon, A)."""
         c = self.cfg
-        self._check(obs, trace, lang)
+        self._check(obs, trace, lang, proprio)
         obs, trace = self._crop(obs, trace, None)
-        cond = self.net.apply(params, obs, trace, lang, method=DPNet.global_cond)
+        cond = self.net.apply(params, obs, trace, lang, proprio, method=DPNet.global_cond)
         eps = lambda x, t, cc: self.net.apply(params, x, t, cc, method=DPNet.eps)  # noqa: E731
         return diffusion.sample(eps, cond, (obs.shape[0], c.horizon, c.action_dim), key, c.diffusion)

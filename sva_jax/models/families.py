@@ -22,6 +22,7 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
+from sva_jax.data import windows
 from sva_jax.models import sva as sva_lib
 from sva_jax.models import vae as vae_lib
 from sva_jax.models.diffusion_policy import DiffusionPolicy
@@ -67,7 +68,9 @@ class Family:
       ``loss`` reads
     * ``loss(s, params, frozen, inputs, key) -> (loss, metrics)``; ``frozen`` maps each of
       :attr:`frozen_stages` to that stage's EMA weights
-    * ``act(s, params, frozen, history, trace, lang, key) -> (B, chunk, 7)``
+    * ``act(s, params, frozen, history, trace, lang, key[, proprio]) -> (B, chunk, 7)``; ``proprio`` (B, D)
+      normalized, the robot's state at the current frame, is passed only to a policy trained with
+      ``--data.proprio`` (a family that never reads it need not take it)
     * ``predict_video(...same...) -> (future (B, h, H, W, 3) in [-1, 1], actions)``, or None: no video head
     * ``encode_frames(s, frozen, frames) -> latents`` (FVD surrogate), or None
     * ``frames_read(s) -> (k, m) | None``: the training windows' history and future frames ``inputs``
@@ -130,8 +133,13 @@ def _sva_config(cfg: Any, trace_mode: str, use_lang: bool) -> sva_lib.SVAConfig:
     return dataclasses.replace(
         cfg.sva, trace_mode=trace_mode, latent_size=cfg.vae.latent_size, latent_channels=cfg.vae.latent_channels,
         n_history=d.history, n_future=d.future, action_chunk=d.chunk, action_dim=7, text_dim=cfg.text.dim,
-        use_lang=use_lang, compute_dtype="bfloat16" if cfg.bf16 else "float32",
+        use_lang=use_lang, compute_dtype="bfloat16" if cfg.bf16 else "float32", proprio_dim=proprio_dim(cfg),
     )
+
+
+def proprio_dim(cfg: Any) -> int:
+    """Width of the policy's proprio input (``--data.proprio``'s keys); 0 without one."""
+    return windows.WindowSpec(proprio=tuple(cfg.data.proprio)).proprio_dim
 
 
 def _sva_trace_mode(cfg: Any) -> str:
@@ -154,6 +162,8 @@ def _sva_inputs(s: Setup, batch: dict, text: np.ndarray) -> dict:
         out["trace"] = batch["trace"]
     if s.model.use_lang:
         out["lang"] = text[batch["language_id"]]
+    if s.model.proprio_dim:
+        out["proprio"] = batch["proprio"]
     return out
 
 
@@ -177,14 +187,15 @@ def _sva_obs(s: Setup, frozen: Any, history: Array, trace: Array | None, lang: A
     return lat["history"], lat.get("trace"), lang if s.model.use_lang else None
 
 
-def _sva_act(s: Setup, params: Any, frozen: Any, history: Array, trace: Array, lang: Array, key: Array) -> Array:
-    return sva_lib.SVA(s.model).predict_actions(params, *_sva_obs(s, frozen, history, trace, lang), key)
+def _sva_act(s: Setup, params: Any, frozen: Any, history: Array, trace: Array, lang: Array, key: Array,
+             proprio: Array | None = None) -> Array:
+    return sva_lib.SVA(s.model).predict_actions(params, *_sva_obs(s, frozen, history, trace, lang), key, proprio)
 
 
 def _sva_predict_video(s: Setup, params: Any, frozen: Any, history: Array, trace: Array, lang: Array,
-                       key: Array) -> tuple[Array, Array]:
+                       key: Array, proprio: Array | None = None) -> tuple[Array, Array]:
     future, actions = sva_lib.SVA(s.model).predict_video_and_actions(
-        params, *_sva_obs(s, frozen, history, trace, lang), key)
+        params, *_sva_obs(s, frozen, history, trace, lang), key, proprio)
     return vae_lib.decode_latents(frozen["vae"], future, s.cfg.vae, s.latent_scale), actions
 
 
@@ -206,7 +217,7 @@ def _latent_family(name: str, model_config: Callable, run_name: Callable, trace_
 # ------------------------------------------------------------ Diffusion Policy
 def _dp_config(cfg: Any, cond_mode: str) -> Any:
     return dataclasses.replace(cfg.dp, cond_mode=cond_mode, image_size=cfg.data.image_size, horizon=cfg.data.chunk,
-                               action_dim=7, text_dim=cfg.text.dim)
+                               action_dim=7, text_dim=cfg.text.dim, proprio_dim=proprio_dim(cfg))
 
 
 def _check_dp(cfg: Any) -> None:
@@ -230,6 +241,8 @@ def _dp_inputs(s: Setup, batch: dict, text: np.ndarray) -> dict:
         out["trace"] = batch["trace"]
     if s.model.cond_mode == "lang":
         out["lang"] = text[batch["language_id"]]
+    if s.model.proprio_dim:
+        out["proprio"] = batch["proprio"]
     return out
 
 
@@ -237,9 +250,10 @@ def _dp_loss(s: Setup, params: Any, frozen: Any, batch: dict, key: Array) -> tup
     return DiffusionPolicy(s.model).loss(params, batch, key)
 
 
-def _dp_act(s: Setup, params: Any, frozen: Any, history: Array, trace: Array, lang: Array, key: Array) -> Array:
+def _dp_act(s: Setup, params: Any, frozen: Any, history: Array, trace: Array, lang: Array, key: Array,
+            proprio: Array | None = None) -> Array:
     obs = history[:, -s.model.n_obs_steps:]
-    return DiffusionPolicy(s.model).predict_actions(params, obs, *_dp_cond(s, trace, lang), key)
+    return DiffusionPolicy(s.model).predict_actions(params, obs, *_dp_cond(s, trace, lang), key, proprio)
 
 
 def _dp_frames(s: Setup) -> tuple[int, int]:

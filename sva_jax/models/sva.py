@@ -18,7 +18,9 @@ embedded on the j-th 1/chunk of the flattened (slot, token) sequence and a
 learned "no action" embedding replaces it whenever actions are not an input.
 With language, a projected text vector (or a learned null vector, dropped
 with p = lang_drop_prob for classifier-free guidance) fills n_lang_tokens
-prefix tokens.
+prefix tokens. With ``proprio_dim`` > 0 the robot's own state at the current
+frame (normalized, ``--data.proprio``) is projected and added to every video
+token, in every mode: a global condition of the whole sequence.
 
 Batch contract (latents only: the VAE is frozen and runs outside the model,
 see :func:`encode_window_images`):
@@ -35,6 +37,8 @@ actions         (B, chunk, action_dim)       normalized to [-1, 1]; any finite v
 has_actions     (B,) bool                    False for actionless windows (optional,
                                              default all True)
 lang            (B, text_dim) float          text vector (required iff use_lang)
+proprio         (B, proprio_dim) float       the robot's state at the current frame (iff
+                                             proprio_dim > 0)
 ==============  ===========================  ==========================================
 
 h' must equal h (frame slots pair them). Other keys (the loader's
@@ -100,6 +104,7 @@ class SVAConfig:
     action_dim: Derived[int] = 7  # 3 delta position + 3 delta axis-angle + gripper, normalized
     use_lang: bool = False  # language prefix tokens (--model uva always has them)
     text_dim: Derived[int] = 512  # size of the text vectors in batch["lang"]
+    proprio_dim: Derived[int] = 0  # width of batch["proprio"] (--data.proprio); 0: no proprio input
     n_lang_tokens: int = 64  # prefix tokens the text vector is repeated into (UVA: 64)
     lang_drop_prob: float = 0.1  # training: replace the text by a learned null vector (for guidance)
     cfg_scale: float = 1.0  # classifier-free guidance on language at inference; 1 = off
@@ -201,6 +206,9 @@ class SVAConfig:
         if self.use_lang:
             lang = jax.random.normal(ks[4], (batch, self.text_dim))
             out["lang"] = lang / jnp.linalg.norm(lang, axis=-1, keepdims=True)
+        if self.proprio_dim:
+            out["proprio"] = jax.random.uniform(jax.random.fold_in(key, 5), (batch, self.proprio_dim), minval=-1,
+                                                maxval=1)
         return out
 
 
@@ -223,6 +231,8 @@ class SVANet(nn.Module):
         self.no_action_embed = self.param("no_action_embed", pos_init, (w,))
         self.temporal_pos = self.param("temporal_pos", pos_init, (c.n_future, w))
         self.spatial_pos = self.param("spatial_pos", pos_init, (c.tokens_per_slot, w))
+        if c.proprio_dim:
+            self.proprio_proj = nn.Dense(w, kernel_init=dense_init)
         if c.use_lang:
             self.lang_proj = LangProjection(w)
             self.lang_null = self.param("lang_null", pos_init, (c.text_dim,))
@@ -245,6 +255,7 @@ class SVANet(nn.Module):
         actions_visible: Array,  # (B,) bool
         lang_visible: Array,  # (B,) bool
         train: bool,
+        proprio: Array | None = None,  # (B, proprio_dim), iff cfg.proprio_dim
     ) -> Array:
         """Inputs -> decoder outputs of the video tokens (B, T, N, width)."""
         c = self.cfg
@@ -262,6 +273,8 @@ class SVANet(nn.Module):
             tr_tok = jnp.broadcast_to(self.trace_proj(trace.reshape(b, 1, n_tok, ch)), (b, t, n_tok, w))
             tok = jnp.concatenate([tok, tr_tok], axis=2)
         tok = tok + self.temporal_pos[None, :, None] + self.spatial_pos[None, None]
+        if c.proprio_dim:
+            tok = tok + self.proprio_proj(proprio)[:, None, None]
         x = tok.reshape(b, t * c.tokens_per_slot, w)
         if c.use_lang:
             text = jnp.where(lang_visible[:, None], lang, self.lang_null)
@@ -290,7 +303,8 @@ class SVANet(nn.Module):
         b = batch["history"].shape[0]
         masks = (jnp.ones((b, c.n_tokens), bool), jnp.zeros((b,), bool), jnp.ones((b,), bool), jnp.ones((b,), bool))
         z = self.tokens_to_z(
-            batch["history"], batch["future"], batch.get("trace"), batch["actions"], batch.get("lang"), *masks, False
+            batch["history"], batch["future"], batch.get("trace"), batch["actions"], batch.get("lang"), *masks, False,
+            batch.get("proprio"),
         )
         zt = z.reshape(-1, z.shape[-1])
         t = jnp.zeros((zt.shape[0],), jnp.int32)
@@ -358,13 +372,13 @@ class SVA:
     def _check(self, name: str, x: Array | None, shape: tuple[int | None, ...]) -> None:
         if x is None:
             c = self.cfg
-            why = f"trace_mode={c.trace_mode!r}, use_lang={c.use_lang}"
+            why = f"trace_mode={c.trace_mode!r}, use_lang={c.use_lang}, proprio_dim={c.proprio_dim}"
             raise ValueError(f"SVA: batch field {name!r} is required ({why})")
         if x.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, x.shape)):
             want = tuple("B" if s is None else s for s in shape)
             raise ValueError(f"SVA: batch field {name!r} has shape {tuple(x.shape)}, expected {want}")
 
-    def _check_obs(self, history: Array, trace: Array | None, lang: Array | None) -> None:
+    def _check_obs(self, history: Array, trace: Array | None, lang: Array | None, proprio: Array | None = None) -> None:
         c = self.cfg
         lat = (c.latent_size, c.latent_size, c.latent_channels)
         self._check("history", history, (None, c.n_history) + lat)
@@ -372,6 +386,8 @@ class SVA:
             self._check("trace", trace, (None,) + lat)
         if c.use_lang:
             self._check("lang", lang, (None, c.text_dim))
+        if c.proprio_dim:
+            self._check("proprio", proprio, (None, c.proprio_dim))
 
     # ---------------------------------------------------------------- training
     def mask_ratio(self, key: Array) -> Array:
@@ -433,8 +449,8 @@ class SVA:
         """
         c = self.cfg
         history, future = batch["history"], batch["future"]
-        trace, lang = batch.get("trace"), batch.get("lang")
-        self._check_obs(history, trace, lang)
+        trace, lang, proprio = batch.get("trace"), batch.get("lang"), batch.get("proprio")
+        self._check_obs(history, trace, lang, proprio)
         b = history.shape[0]
         self._check("future", future, (b, c.n_future, c.latent_size, c.latent_size, c.latent_channels))
         self._check("actions", batch["actions"], (b, c.action_chunk, c.action_dim))
@@ -464,6 +480,7 @@ class SVA:
             mode == MODE_DYNAMICS,
             lang_visible,
             True,
+            proprio,
             method=SVANet.tokens_to_z,
             rngs={"dropout": k_drop},
         )
@@ -512,7 +529,7 @@ class SVA:
         return total, metrics
 
     # --------------------------------------------------------------- inference
-    def _z(self, params, history, future, trace, lang, future_mask, lang_visible: bool) -> Array:
+    def _z(self, params, history, future, trace, lang, future_mask, lang_visible: bool, proprio=None) -> Array:
         b = history.shape[0]
         c = self.cfg
         return self.net.apply(
@@ -527,15 +544,16 @@ class SVA:
             jnp.zeros((b,), bool),
             jnp.full((b,), lang_visible),
             False,
+            proprio,
             method=SVANet.tokens_to_z,
         )
 
-    def _z_guided(self, params, history, future, trace, lang, future_mask):
+    def _z_guided(self, params, history, future, trace, lang, future_mask, proprio=None):
         """z with the text (and, when guiding, z with the null text as a pair)."""
-        z = self._z(params, history, future, trace, lang, future_mask, True)
+        z = self._z(params, history, future, trace, lang, future_mask, True, proprio)
         if self.cfg.cfg_scale == 1.0:
             return z
-        return z, self._z(params, history, future, trace, lang, future_mask, False)
+        return z, self._z(params, history, future, trace, lang, future_mask, False, proprio)
 
     def _sample_actions(self, params, z, key) -> Array:
         c = self.cfg
@@ -550,18 +568,19 @@ class SVA:
         return a.reshape(b, c.action_chunk, c.action_dim)
 
     def predict_actions(
-        self, params: Any, obs_latents: Array, trace_latents: Array | None, lang: Array | None, key: Array
+        self, params: Any, obs_latents: Array, trace_latents: Array | None, lang: Array | None, key: Array,
+        proprio: Array | None = None,
     ) -> Array:
         """Fast policy: one transformer pass with every future token masked, then action diffusion only.
 
-        obs_latents (B, h', n, n, C), trace_latents (B, n, n, C) or None, lang (B, text_dim) or None
-        -> actions (B, chunk, action_dim) in [-1, 1].
+        obs_latents (B, h', n, n, C), trace_latents (B, n, n, C) or None, lang (B, text_dim) or None, proprio
+        (B, proprio_dim) iff the model has it -> actions (B, chunk, action_dim) in [-1, 1].
         """
         c = self.cfg
-        self._check_obs(obs_latents, trace_latents, lang)
+        self._check_obs(obs_latents, trace_latents, lang, proprio)
         b = obs_latents.shape[0]
         future = jnp.zeros_like(obs_latents)
-        z = self._z_guided(params, obs_latents, future, trace_latents, lang, jnp.ones((b, c.n_tokens), bool))
+        z = self._z_guided(params, obs_latents, future, trace_latents, lang, jnp.ones((b, c.n_tokens), bool), proprio)
         return self._sample_actions(params, z, key)
 
     def video_mask_schedule(self) -> np.ndarray:
@@ -575,7 +594,8 @@ class SVA:
         return np.asarray(lens + [0], np.int32)
 
     def predict_video_and_actions(
-        self, params: Any, obs_latents: Array, trace_latents: Array | None, lang: Array | None, key: Array
+        self, params: Any, obs_latents: Array, trace_latents: Array | None, lang: Array | None, key: Array,
+        proprio: Array | None = None,
     ) -> tuple[Array, Array]:
         """MaskGIT-style video generation, then actions from the last iteration's decoder outputs.
 
@@ -587,7 +607,7 @@ class SVA:
         with vae.decode_latents), and actions (B, chunk, action_dim).
         """
         c = self.cfg
-        self._check_obs(obs_latents, trace_latents, lang)
+        self._check_obs(obs_latents, trace_latents, lang, proprio)
         b, t, n_tok, ch = obs_latents.shape[0], c.n_future, c.n_tokens, c.latent_channels
         k_order, k_iters, k_action = jax.random.split(key, 3)
         rank = jnp.argsort(jnp.argsort(jax.random.uniform(k_order, (b, n_tok)), axis=-1), axis=-1)
@@ -598,7 +618,8 @@ class SVA:
         def iteration(k, state):
             future, _ = state
             masked = rank < mask_lens[k]
-            z = self._z_guided(params, obs_latents, future.reshape(obs_latents.shape), trace_latents, lang, masked)
+            z = self._z_guided(params, obs_latents, future.reshape(obs_latents.shape), trace_latents, lang, masked,
+                               proprio)
             new = diffusion.sample(
                 eps, jax.tree.map(flat, z), (b * t * n_tok, ch), jax.random.fold_in(k_iters, k),
                 c.diffusion, c.video_temperature,

@@ -35,7 +35,7 @@ from sva_jax.data import loader, traces
 from sva_jax.eval import harness, outputs
 from sva_jax.eval.config import EvalConfig
 from sva_jax.eval.episodes import Episode, EvalInputError
-from sva_jax.eval.policy import EvalPolicy, as_eval_policy, expert_policy
+from sva_jax.eval.policy import EvalPolicy, as_eval_policy, expert_policy, observed_proprio
 from sva_jax.suite import get_suite, scenes
 
 
@@ -169,13 +169,14 @@ class SteerService:
         scene_tasks = self.scene_groups[self.by_name[task].scene]
         return harness.scene_env(tuple(scene_tasks), self.image_hw, self.cfg.shadows)
 
-    def _start(self, episode: Episode) -> tuple[np.ndarray, np.ndarray]:
-        """(first frame (H, W, 3) uint8, EE pixel (2,)) of the episode's initial state (as the harness starts)."""
+    def _start(self, episode: Episode) -> tuple[np.ndarray, dict]:
+        """(first frame (H, W, 3) uint8, the env's observation (a batch of one)) of the episode's initial state,
+        as the harness starts it."""
         env = self._env(episode.task)
         task_id = env.task_index(episode.task)
         qpos = harness.initial_qpos(env, episode, task_id)
         state, frames = harness.start_worlds(env, jnp.asarray(qpos[None]), env.task_batch([task_id]))
-        return frames[0], np.asarray(state.obs["ee_pixel"][0], np.float32)
+        return frames[0], state.obs
 
     def first_frame(self, task: str, seed: int) -> dict:
         """The agentview image a trace is drawn on (PNG data URL) and the gripper's pixel in it."""
@@ -183,8 +184,9 @@ class SteerService:
             raise EvalInputError(f"task: unknown task {task!r}; suite {self.suite!r} has {sorted(self.by_name)}")
         with self._render_lock:
             if (task, seed) not in self._frames:
-                frame, ee = self._start(Episode(task=task, trace=np.zeros((0, 2), np.float32),
-                                                image_hw=self.image_hw, seed=seed))
+                frame, obs = self._start(Episode(task=task, trace=np.zeros((0, 2), np.float32),
+                                                 image_hw=self.image_hw, seed=seed))
+                ee = np.asarray(obs["ee_pixel"][0], np.float32)
                 self._frames[(task, seed)] = {"task": task, "seed": seed, "image_size": list(self.image_hw),
                                               "image": encode_image(frame), "ee": ee.tolist()}
                 while len(self._frames) > 256:
@@ -314,7 +316,7 @@ class SteerService:
             self._predict = runtime.jit_model(bundle.predict_video)
         h, w = self.image_hw
         with self._render_lock:
-            frame, _ = self._start(ep)
+            frame, obs = self._start(ep)
         n = self.policy.window.history
         history = jnp.broadcast_to(loader.images_to_float(frame[None, None]), (1, n, h, w, 3))
         mask = jnp.asarray(np.arange(n)[None] == n - 1)
@@ -322,7 +324,9 @@ class SteerService:
         lang = jnp.asarray(bundle.embed_language([self.by_name[ep.task].language]), jnp.float32)
         scene_index = list(self.scene_groups).index(self.by_name[ep.task].scene)
         key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), scene_index), 0)
-        future, _ = self._predict(history, mask, trace, lang, key)
+        keys = self.policy.window.proprio
+        extra = {"proprio": observed_proprio(obs, keys)} if keys else {}
+        future, _ = self._predict(history, mask, trace, lang, key, **extra)
         future = np.asarray(jnp.clip((future[0] + 1.0) * 127.5, 0, 255)).astype(np.uint8)
         return [encode_image(upscale(f, self.cfg.video_size)) for f in future]
 

@@ -18,17 +18,19 @@ from sva_jax.data.windows import ActionStats, WindowSpec
 
 Array = Any
 
-# act(history, history_mask, trace, lang, key) -> actions
+# act(history, history_mask, trace, lang, key, proprio=None) -> actions
 #   history      (B, h', H, W, 3) float32 in [-1, 1], oldest first, last = current frame
 #   history_mask (B, h') bool, False where a frame before the episode start was repeated
 #   trace        (B, H, W, 3) float32 in [-1, 1] (traces.render_uint8 -> loader.images_to_float)
 #   lang         (B, D) float32 from embed_language
 #   key          PRNG key
+#   proprio      (B, D) float32, window.proprio's keys of the current step in environment units (the
+#                simulator's State.obs), for a policy trained with --data.proprio; None otherwise
 #   -> actions   (B, chunk, 7) float32 in environment units (normalization undone)
-ActFn = Callable[[Array, Array, Array, Array, Array], Array]
+ActFn = Callable[..., Array]
 
-# predict_video(history, history_mask, trace, lang, key) -> (future (B, h, H, W, 3) in [-1, 1], actions)
-VideoFn = Callable[[Array, Array, Array, Array, Array], tuple[Array, Array]]
+# predict_video(history, history_mask, trace, lang, key, proprio=None) -> (future (B, h, H, W, 3) in [-1, 1], actions)
+VideoFn = Callable[..., tuple[Array, Array]]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -41,25 +41,27 @@ def policy_json_path(run_dir: str) -> str:
 
 
 def batch_predictor(setup: families.Setup, with_video: bool) -> Callable:
-    """jit-compiled ``(params, frozen, history, trace, lang, key) -> (normalized actions, future or None)``.
+    """jit-compiled ``(params, frozen, history, trace, lang, key[, proprio]) -> (normalized actions, future or
+    None)``; ``proprio`` normalized, as the loader's batches hold it, only for a policy with ``--data.proprio``
+    (a family's ``act`` takes it only then).
 
     ``future`` (decoded frames in [-1, 1]) only with ``with_video`` for a family with a video head.
     """
     family = families.get(setup.cfg.model)
     if with_video and family.predict_video is not None:
-        def predict(params, frozen, history, trace, lang, key):
-            future, actions = family.predict_video(setup, params, frozen, history, trace, lang, key)
+        def predict(params, frozen, history, trace, lang, key, *proprio):
+            future, actions = family.predict_video(setup, params, frozen, history, trace, lang, key, *proprio)
             return actions, future
     else:
-        def predict(params, frozen, history, trace, lang, key):
-            return family.act(setup, params, frozen, history, trace, lang, key), None
+        def predict(params, frozen, history, trace, lang, key, *proprio):
+            return family.act(setup, params, frozen, history, trace, lang, key, *proprio), None
     return runtime.jit_model(predict)
 
 
 # --------------------------------------------------------------- policy.json
 def write_policy_json(run_dir: str, cfg: TrainConfig, latent_scale: float | None, stats: windows.ActionStats,
                       window: windows.WindowSpec, robot: tuple[str, ...], video: tuple[str, ...],
-                      languages: tuple[str, ...]) -> None:
+                      languages: tuple[str, ...], proprio_stats: windows.ActionStats | None = None) -> None:
     """What loading the run's policy needs besides the weights (process 0 writes it)."""
     if jax.process_index() != 0:
         return
@@ -67,6 +69,7 @@ def write_policy_json(run_dir: str, cfg: TrainConfig, latent_scale: float | None
     ckpt_lib.write_json(policy_json_path(run_dir), {
         "format": POLICY_FORMAT, "config": config_lib.to_json(cfg), "latent_scale": latent_scale,
         "action_stats": stats.to_json(), "window": config_lib.to_json(window),
+        "proprio_stats": proprio_stats.to_json() if proprio_stats is not None else None,
         "data": {"robot": [os.path.abspath(p) for p in robot], "video": [os.path.abspath(p) for p in video],
                  "languages": list(languages)},
     })
@@ -110,6 +113,17 @@ def _legacy_policy(run_dir: str):
     return cfg, scale, stats, programs.window_spec(cfg), list(robot or programs.data_files(cfg).robot)
 
 
+def _proprio_stats(run_dir: str, window: windows.WindowSpec) -> windows.ActionStats | None:
+    """The statistics the run normalized its proprio input with (policy.json), None for a policy without it."""
+    if not window.proprio:
+        return None
+    path = policy_json_path(run_dir)
+    data = ckpt_lib.read_json(path).get("proprio_stats")
+    if data is None:
+        raise ValueError(f"{path}: proprio_stats: missing for window.proprio {list(window.proprio)}")
+    return windows.ActionStats.from_json(data, source=f"{path}: proprio_stats")
+
+
 # ------------------------------------------------------------------- loading
 def load_bundle(run_dir: str) -> PolicyBundle:
     """The run's policy (EMA weights of its last finetune checkpoint) as a :class:`PolicyBundle`."""
@@ -125,13 +139,23 @@ def load_bundle(run_dir: str) -> PolicyBundle:
     frozen = {stage: ckpt_lib.final_ema(run_dir, stage)[0] for stage in family.frozen_stages}
     encoder = TextEncoder(cfg.text)
 
-    def act(history, history_mask, trace, lang, key):
-        del history_mask  # training windows repeat the first frame the same way, unflagged to the model
-        return stats.unnormalize(family.act(setup, params, frozen, history, trace, lang, key))
+    proprio_stats = _proprio_stats(run_dir, window)
 
-    def video(history, history_mask, trace, lang, key):
+    def normalized(proprio) -> tuple:  # the family's extra argument: (normalized proprio,) or none at all
+        if not window.proprio:
+            return ()
+        if proprio is None:
+            raise ValueError(f"{run_dir}: the policy reads its proprio {list(window.proprio)}; none was given")
+        return (proprio_stats.normalize(proprio),)
+
+    def act(history, history_mask, trace, lang, key, proprio=None):
+        del history_mask  # training windows repeat the first frame the same way, unflagged to the model
+        return stats.unnormalize(family.act(setup, params, frozen, history, trace, lang, key, *normalized(proprio)))
+
+    def video(history, history_mask, trace, lang, key, proprio=None):
         del history_mask
-        future, actions = family.predict_video(setup, params, frozen, history, trace, lang, key)
+        future, actions = family.predict_video(setup, params, frozen, history, trace, lang, key,
+                                               *normalized(proprio))
         return future, stats.unnormalize(actions)
 
     encode = None if family.encode_frames is None else functools.partial(family.encode_frames, setup, frozen)

@@ -95,7 +95,7 @@ def window_spec(cfg: TrainConfig) -> windows.WindowSpec:
     d = cfg.data
     return windows.WindowSpec(history=d.history, future=d.future, stride=d.stride, chunk=d.chunk,
                               trace_span=d.trace_span, image_hw=(d.image_size, d.image_size),
-                              trace_thickness=d.trace_thickness, action_pad=d.action_pad)
+                              trace_thickness=d.trace_thickness, action_pad=d.action_pad, proprio=tuple(d.proprio))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -163,6 +163,19 @@ def dataset_facts(cfg: TrainConfig, files: programs.DataFiles, datasets: list,
     return stats, languages
 
 
+def proprio_facts(cfg: TrainConfig, datasets: list, run_dir: str) -> windows.ActionStats | None:
+    """The policy's proprio statistics (``--data.proprio``; computed once per run, then read back), or None."""
+    if not cfg.data.proprio:
+        return None
+    path = os.path.join(run_dir, "proprio_stats.json")
+    if os.path.exists(path):
+        return windows.ActionStats.load(path)
+    stats = windows.proprio_stats(datasets, tuple(cfg.data.proprio), split="train")
+    if jax.process_index() == 0:
+        stats.save(path)
+    return stats
+
+
 def _host_seed(seed: int, stage: str) -> int:
     return (seed * 1_000_003 + STAGES.index(stage) * 7919 + jax.process_index() * 104_729) % (2**31)
 
@@ -175,10 +188,11 @@ def _grid(rows: list[np.ndarray]) -> np.ndarray:
 
 
 def valid_batch(cfg: TrainConfig, paths: tuple[str, ...], spec: windows.WindowSpec, stats: windows.ActionStats,
-                size: int, actionless: bool) -> dict:
+                size: int, actionless: bool, proprio_stats: windows.ActionStats | None = None) -> dict:
     """A fixed batch of held-out (mask/valid) windows for end-of-stage metrics and sample images."""
     sources = [Source(p, split="valid", actionless=True if actionless else None) for p in paths]
-    with Loader(sources, spec, batch_size=size, seed=cfg.seed, action_stats=stats, prefetch=0) as loader:
+    with Loader(sources, spec, batch_size=size, seed=cfg.seed, action_stats=stats, prefetch=0,
+                proprio_stats=proprio_stats) as loader:
         return loader.batch_at({"epoch": 0, "position": 0})
 
 
@@ -246,6 +260,7 @@ def evaluate_policy(cfg: TrainConfig, program: programs.Program, act: Callable, 
     6x the policy mode's on the `gpu` preset (BUILD_NOTES.md, "The `gpu` recipe").
     """
     lang = program.text[batch["language_id"]]
+    proprio = (batch["proprio"],) if "proprio" in batch else ()  # only a policy with --data.proprio takes it
     key_act, key_video = jax.random.split(jax.random.PRNGKey(cfg.seed + 1))
     metrics: dict = {"valid_windows": len(batch["history"])}
     labelled = batch["action_mask"] & batch["has_actions"][:, None]
@@ -254,10 +269,11 @@ def evaluate_policy(cfg: TrainConfig, program: programs.Program, act: Callable, 
         return float(action_metrics.action_mse(actions, batch["actions"], labelled)["mse"])
 
     if labelled.any():
-        metrics["valid_action_mse"] = mse(act(ema, frozen, batch["history"], batch["trace"], lang, key_act)[0])
+        metrics["valid_action_mse"] = mse(act(ema, frozen, batch["history"], batch["trace"], lang, key_act,
+                                              *proprio)[0])
     if video is None:
         return metrics, None
-    joint, future = video(ema, frozen, batch["history"], batch["trace"], lang, key_video)
+    joint, future = video(ema, frozen, batch["history"], batch["trace"], lang, key_video, *proprio)
     if labelled.any():
         metrics["valid_joint_action_mse"] = mse(joint)
     future = np.asarray(future)
@@ -279,6 +295,7 @@ class StageContext:
     languages: tuple[str, ...]
     logger: McapLogger | None
     progress: bool
+    proprio_stats: windows.ActionStats | None = None  # --data.proprio's statistics (None without it)
     started: float = dataclasses.field(default_factory=time.perf_counter)
     steps_run: int = 0  # optimizer steps taken by this invocation, all stages together
 
@@ -415,10 +432,11 @@ def _prepare_stage(ctx: StageContext, stage: str) -> _StageRun:
     part("init")  # fresh parameters (the initializer compiled and run) or the pretrained ones, optimizer state
     if stage == "finetune":
         policy_lib.write_policy_json(ctx.run_dir, cfg, scale, ctx.stats, programs.window_spec(cfg), ctx.files.robot,
-                                     ctx.files.video, ctx.languages)
+                                     ctx.files.video, ctx.languages, ctx.proprio_stats)
     tables = frame_latents(ctx, program, frozen) if program.cached_latents else None
     part("latent_cache")
-    loader = stage_loader(cfg, program, ctx.stats, rows // n_proc, _host_seed(cfg.seed, stage), tables)
+    loader = stage_loader(cfg, program, ctx.stats, rows // n_proc, _host_seed(cfg.seed, stage), tables,
+                          proprio_stats=ctx.proprio_stats)
     ckpts = ckpt_lib.StageCheckpoints(ctx.run_dir, stage, cfg.keep_checkpoints)
     part("loader")
     return _StageRun(ctx, stage, program, state, frozen, (state_sh, frozen_sh),
@@ -441,7 +459,8 @@ def _held_out_probe(ctx: StageContext, stage: str, program: programs.Program) ->
     cfg, robot = ctx.cfg, stage == "finetune"
     paths = ctx.files.robot if robot else ctx.files.all
     batch = functools.cache(lambda: valid_batch(cfg, paths, programs.window_spec(cfg), ctx.stats,
-                                                16 if stage == "vae" else 8, actionless=not robot))
+                                                16 if stage == "vae" else 8, actionless=not robot,
+                                                proprio_stats=ctx.proprio_stats))
     if stage == "vae":
         return lambda ema, frozen: vae_probe(cfg, ema, batch())
     act = policy_lib.batch_predictor(program.setup, with_video=False)
@@ -609,6 +628,7 @@ def train(cfg: TrainConfig, progress: bool = True, devices: list | None = None) 
     try:
         run_dir = ckpt_lib.prepare_run_dir(cfg)
         stats, languages = dataset_facts(cfg, files, datasets, run_dir)
+        proprio_stats = proprio_facts(cfg, datasets, run_dir)
     finally:
         for d in datasets:
             d.close()
@@ -624,7 +644,7 @@ def train(cfg: TrainConfig, progress: bool = True, devices: list | None = None) 
     try:
         if logger:
             logger.add_metadata("config", {"json": json.dumps(config_lib.to_json(cfg))})
-        ctx = StageContext(cfg, run_dir, mesh, files, stats, languages, logger, progress)
+        ctx = StageContext(cfg, run_dir, mesh, files, stats, languages, logger, progress, proprio_stats)
         for stage in cfg.stages:
             done = ckpt_lib.stage_done(run_dir, stage)
             if done is not None:
