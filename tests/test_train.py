@@ -531,9 +531,11 @@ def test_a_policy_trained_with_proprio_reads_the_simulators_state_in_the_evaluat
     assert np.abs(actions - np.asarray(act(history, mask, history[:, 0], lang, key, proprio=proprio[::-1]))).max() > 0
     with pytest.raises(ValueError, match=r"reads its proprio \['gripper_states', 'ee_pos'\]; none was given"):
         bundle.act(history, mask, history[:, 0], lang, key)
+    seen = {}  # the evaluator's plan, given the env state: what it hands the bundle
+    recording = dataclasses.replace(bundle, act=lambda *args, **kwargs: seen.update(kwargs) or actions)
     state = types.SimpleNamespace(obs=obs)  # what the harness's plan reads: the env state's observation
-    _, planned = from_bundle(bundle).plan(None, (), PlanInput(state, history, mask, history[:, 0], lang), key)
-    np.testing.assert_allclose(np.asarray(planned), actions, rtol=1e-5, atol=1e-6)
+    from_bundle(recording).plan(None, (), PlanInput(state, history, mask, history[:, 0], lang), key)
+    np.testing.assert_array_equal(np.asarray(seen["proprio"]), proprio)  # the window's keys, in its order
 
 
 DATA_PARALLEL_SCRIPT = textwrap.dedent(
