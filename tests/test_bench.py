@@ -20,7 +20,8 @@ def test_sim_bench_measures_each_chosen_scene_into_the_json(tmp_path):
     row = doc["scenes"]["TINY_KITCHEN"]
     assert row["tasks"] == 6 and row["physics"]["2"]["steps_per_s"] > 0
     physics = row["physics"]["2"]
-    assert physics["contact_slots"] > 0 and 0 < physics["contacts_touching"] <= physics["contact_slots"]  # objects rest on the table
+    # the objects rest on the table: some slots touch
+    assert physics["contact_slots"] > 0 and 0 < physics["contacts_touching"] <= physics["contact_slots"]
     assert row["render"]["frames_per_s"] > 0 and row["render"]["image_size"] == 16
     assert row["expert"] == {}  # --expert-episodes 0: no expert run
 

@@ -129,7 +129,8 @@ class DPConfig:
         if self.cond_mode == "trace":
             out["trace"] = smooth(ks[3], (batch,))
         if self.proprio_dim:
-            out["proprio"] = jax.random.uniform(jax.random.fold_in(key, 4), (batch, self.proprio_dim), minval=-1, maxval=1)
+            out["proprio"] = jax.random.uniform(jax.random.fold_in(key, 4), (batch, self.proprio_dim),
+                                                minval=-1, maxval=1)
         return out
 
 
