@@ -135,10 +135,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     final, clean, noisy, acted = run(jnp.float32(0.0), jnp.int32(1), jnp.ones(7, jnp.float32))
     acted_np = np.asarray(acted, bool)
     stats = ActionStats.compute([np.asarray(clean)[acted_np]])  # the expert's own noise-free actions
-    half_range = np.where(stats.maximum > stats.minimum, 0.5 * (stats.maximum - stats.minimum), 0.0)
-    doc["half_range"] = half_range.round(5).tolist()
+    doc["half_range"] = stats.half_range.round(5).tolist()
     print(f"# compiled and ran the noise-free batch ({len(ids)} worlds) in {time.time() - t0:.0f} s", flush=True)
-    half = jnp.asarray(half_range, jnp.float32)
+    half = jnp.asarray(stats.half_range, jnp.float32)
     for hold in cfg.holds:
         for sigma in cfg.sigmas:
             key = _row_key(sigma, hold)

@@ -151,14 +151,18 @@ class ActionStats:
     def _flat(self) -> np.ndarray:
         return self._range <= self.eps
 
+    @property
+    def half_range(self) -> np.ndarray:
+        """(D,) float64: one normalized unit in the data's units (0 for a flat dimension)."""
+        return np.where(self._flat, 0.0, 0.5 * self._range)
+
     def normalize(self, actions: Any) -> Any:
         scale = np.where(self._flat, 0.0, 2.0 / np.where(self._flat, 1.0, self._range)).astype(np.float32)
         offset = np.where(self._flat, 0.0, -1.0).astype(np.float32)
         return (actions - np.asarray(self.minimum, np.float32)) * scale + offset
 
     def unnormalize(self, normalized: Any) -> Any:
-        half_range = np.where(self._flat, 0.0, 0.5 * self._range).astype(np.float32)
-        return (normalized + 1.0) * half_range + np.asarray(self.minimum, np.float32)
+        return (normalized + 1.0) * self.half_range.astype(np.float32) + np.asarray(self.minimum, np.float32)
 
     @classmethod
     def compute(cls, action_arrays: Iterable[np.ndarray]) -> "ActionStats":
@@ -211,15 +215,16 @@ class ActionStats:
         return cls.from_json(data, source=name)
 
 
-def proprio_arrays(record: "hdf5.Demo", keys: Sequence[str], source: str) -> np.ndarray:
-    """(T, D) float32: ``keys`` of one demo's observations side by side; a missing key is named."""
+def proprio_arrays(record: "hdf5.Demo", keys: Sequence[str], source: str, at: Any = slice(None)) -> np.ndarray:
+    """float32: ``keys`` (at least one) of one demo's observations side by side at steps ``at`` ((T, D) for
+    all of them, (D,) for one step); a missing key is named."""
     parts = []
     for key in keys:
         value = getattr(record, key)
         if value is None:
             raise ValueError(f"{source}: data/{record.name}/obs/{key}: missing (the policy's proprio reads it)")
-        parts.append(np.asarray(value, np.float32).reshape(record.num_samples, PROPRIO_KEYS[key]))
-    return np.concatenate(parts, axis=1) if parts else np.zeros((record.num_samples, 0), np.float32)
+        parts.append(np.asarray(value, np.float32).reshape(record.num_samples, PROPRIO_KEYS[key])[at])
+    return np.concatenate(parts, axis=-1)
 
 
 def proprio_stats(datasets: Sequence[hdf5.Dataset], keys: Sequence[str], split: str = "train") -> ActionStats:
@@ -316,7 +321,7 @@ def cut_window(
             actions = action_stats.normalize(actions)
         actions = np.asarray(actions, np.float32)
     if spec.proprio and not info.actionless:
-        proprio = proprio_arrays(record, spec.proprio, info.path)[t]
+        proprio = proprio_arrays(record, spec.proprio, info.path, at=t)
         if proprio_stats is not None:
             proprio = np.asarray(proprio_stats.normalize(proprio), np.float32)
     else:  # no keys, or video without a robot state (another embodiment): zeros, the middle of the range

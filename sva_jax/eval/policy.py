@@ -42,10 +42,6 @@ class PlanInput:
     trace: Array  # (B, H, W, 3) float32 in [-1, 1]
     lang: Array  # (B, D) float32
 
-    def proprio(self, keys) -> Array | None:
-        """The robot's own state as a policy trained with ``window.proprio`` = ``keys`` reads it (None without)."""
-        return observed_proprio(self.state.obs, keys) if keys else None
-
 
 def observed_proprio(obs: dict, keys: Sequence[str]) -> Array:
     """(B, D): ``keys`` of a batch of the env's observations side by side (``window.proprio``'s order), in
@@ -79,7 +75,7 @@ def from_bundle(bundle) -> EvalPolicy:
     keys = bundle.window.proprio
 
     def plan(env, carry, obs: PlanInput, key):
-        extra = {"proprio": obs.proprio(keys)} if keys else {}  # only a policy trained with it takes it
+        extra = {"proprio": observed_proprio(obs.state.obs, keys)} if keys else {}  # only a policy trained with it
         return carry, bundle.act(obs.history, obs.history_mask, obs.trace, obs.lang, key, **extra)
 
     return EvalPolicy(
