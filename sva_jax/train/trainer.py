@@ -145,21 +145,29 @@ def open_datasets(files: programs.DataFiles, after_success: int = 0) -> list:
     return datasets
 
 
+def _stats_once(path: str, compute) -> windows.ActionStats:
+    """Statistics computed once per run (by ``compute()``, saved to ``path`` by the first host), then read back:
+    a resumed run normalizes exactly as it started."""
+    if os.path.exists(path):
+        return windows.ActionStats.load(path)
+    stats = compute()
+    if jax.process_index() == 0:
+        stats.save(path)
+    return stats
+
+
 def dataset_facts(cfg: TrainConfig, files: programs.DataFiles, datasets: list,
                   run_dir: str) -> tuple[windows.ActionStats, tuple]:
     """Action statistics (computed once per run, then read back) and the sorted instruction list, from
     ``datasets`` (the :func:`open_datasets` of ``files``)."""
     languages = hdf5.languages(datasets)
-    stats_file = os.path.join(run_dir, "action_stats.json")
-    if os.path.exists(stats_file):
-        stats = windows.ActionStats.load(stats_file)
-    else:
-        stats = windows.ActionStats.from_datasets(datasets, split="train")
-        if jax.process_index() == 0:
-            stats.save(stats_file)
-            ckpt_lib.write_json(os.path.join(run_dir, "data.json"), {
-                "robot": [os.path.abspath(p) for p in files.robot],
-                "video": [os.path.abspath(p) for p in files.video], "languages": list(languages)})
+    data_file = os.path.join(run_dir, "data.json")
+    if jax.process_index() == 0 and not os.path.exists(data_file):
+        ckpt_lib.write_json(data_file, {
+            "robot": [os.path.abspath(p) for p in files.robot],
+            "video": [os.path.abspath(p) for p in files.video], "languages": list(languages)})
+    stats = _stats_once(os.path.join(run_dir, "action_stats.json"),
+                        lambda: windows.ActionStats.from_datasets(datasets, split="train"))
     return stats, languages
 
 
@@ -167,13 +175,8 @@ def proprio_facts(cfg: TrainConfig, datasets: list, run_dir: str) -> windows.Act
     """The policy's proprio statistics (``--data.proprio``; computed once per run, then read back), or None."""
     if not cfg.data.proprio:
         return None
-    path = os.path.join(run_dir, "proprio_stats.json")
-    if os.path.exists(path):
-        return windows.ActionStats.load(path)
-    stats = windows.proprio_stats(datasets, tuple(cfg.data.proprio), split="train")
-    if jax.process_index() == 0:
-        stats.save(path)
-    return stats
+    return _stats_once(os.path.join(run_dir, "proprio_stats.json"),
+                       lambda: windows.proprio_stats(datasets, tuple(cfg.data.proprio), split="train"))
 
 
 def _host_seed(seed: int, stage: str) -> int:
