@@ -8,7 +8,9 @@ position embedding, and the output gets a third one (MAR's
 
 Dropout applies to attention outputs and MLP outputs; dropout on attention
 probabilities (MAR's ``attn_drop``) is left out so the attention can use
-``jax.nn.dot_product_attention`` (fused kernels on GPU).
+``jax.nn.dot_product_attention``. Its default implementation (JAX 0.9-0.11)
+is XLA's, which computes the full attention matrix; the cuDNN fused kernel
+(``implementation="cudnn"``, bf16 on GPU) has no dropout on probabilities.
 """
 
 from __future__ import annotations
