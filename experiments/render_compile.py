@@ -5,7 +5,7 @@ with and without shadows, and the frames/s it renders a batch of worlds at.
     python -m experiments.render_compile --variant no_shadows --out ...
 
 One variant per process (JAX's persistent cache is turned off here), so every compile starts cold.
-Appends {variant, device, batch, chunk, image_size, compile_s, frames_per_s, checksum, xla_flags} to the JSON
+Appends {variant, device, devices, batch, chunk, image_size, compile_s, frames_per_s, checksum, xla_flags} to the JSON
 list at --out (``experiments/render_compile_flags.sh`` runs it under several XLA flags at once).
 """
 
@@ -37,7 +37,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     xla_flags = os.environ.get("XLA_FLAGS", "")  # as given (runtime.configure may add the CPU default)
     from sva_jax import runtime
 
-    runtime.configure()
+    runtime.configure(host_render=a.render_device == "cpu")
     import jax
     import numpy as np
 
@@ -59,8 +59,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for _ in range(5):
         img = frames.render(poses)
     fps = 5 * a.batch / (time.perf_counter() - t)
-    device = frames.device or jax.devices()[0]
-    row = {"variant": a.variant, "device": str(device.device_kind), "host_cores": os.cpu_count(), "jax": jax.__version__,
+    devices = frames.devices or jax.devices()[:1]
+    row = {"variant": a.variant, "device": str(devices[0].device_kind), "devices": len(devices),
+           "host_cores": os.cpu_count(), "jax": jax.__version__,
            "batch": a.batch, "chunk": frames.chunk, "image_size": a.image_size, "compile_s": compile_s,
            "frames_per_s": fps, "checksum": int(img.astype(np.int64).sum()), "xla_flags": xla_flags}
     print(json.dumps(row), flush=True)

@@ -103,10 +103,38 @@ def host_device():
     return jax.local_devices(backend="cpu")[0]
 
 
-def configure() -> None:
-    """Apply the settings above to this process (call before any JAX computation)."""
-    if not _accelerator_plugin():
+HOST_DEVICE_FLAG = "xla_force_host_platform_device_count"
+
+
+def host_device_count() -> int:
+    """The cores this process may run on: JAX CPU devices for :func:`configure`'s ``host_render``."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # no sched_getaffinity (macOS)
+        return os.cpu_count() or 1
+
+
+def configure(host_render: bool = False) -> None:
+    """Apply the settings above to this process (call before any JAX computation).
+
+    ``host_render``: this process renders frames on the host's CPU (``--render-device cpu``). Where an
+    accelerator plugin is installed, JAX's CPU backend then gets one device per core
+    (:func:`host_device_count`) and the frame program runs on all of them at once
+    (``sim.render.FrameRenderer``): XLA:CPU spreads one program over cores poorly (on a 2-core CPU one device
+    rendered 63 frames/s with both cores and 41 with one, two devices 79; a 16-core GPU host's one device
+    151: BUILD_NOTES.md, "Rendering on the host"). Nothing else changes, since every other
+    program of those processes runs on the accelerator or on the first CPU device. Left alone where the user
+    set the count (``jax_num_cpu_devices``, ``XLA_FLAGS``) and on a CPU-only install, whose default backend the
+    CPU is (the trainer and evaluator would then see several devices).
+    """
+    accelerator = _accelerator_plugin()
+    if not accelerator:
         os.environ["XLA_FLAGS"] = cpu_xla_flags(os.environ.get("XLA_FLAGS", ""))
+    if host_render and accelerator and HOST_DEVICE_FLAG not in os.environ.get("XLA_FLAGS", ""):
+        import jax
+
+        if jax.config.jax_num_cpu_devices < 0:  # the user's own count wins
+            jax.config.update("jax_num_cpu_devices", host_device_count())
     folder = cache_dir()
     if folder is None:
         return

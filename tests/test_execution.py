@@ -300,6 +300,24 @@ def test_configure_leaves_xla_flags_alone_with_a_gpu_plugin(monkeypatch):
     assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/nonexistent --xla_cpu_use_fusion_emitters=false"
 
 
+def test_configure_host_render_leaves_the_cpu_device_count_alone_where_it_must(monkeypatch):
+    """Only where an accelerator plugin is installed and the user has not set the count: on a CPU-only install
+    the CPU is the default backend (the trainer's mesh would see every device). JAX's backends are up in this
+    process, so an attempted update would raise."""
+    jax.devices()
+    count = jax.config.jax_num_cpu_devices
+    monkeypatch.setenv("SVA_JAX_CACHE", "0")
+    monkeypatch.setattr(runtime, "_accelerator_plugin", lambda: False)
+    runtime.configure(host_render=True)
+    monkeypatch.setattr(runtime, "_accelerator_plugin", lambda: True)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=3")
+    runtime.configure(host_render=True)
+    assert jax.config.jax_num_cpu_devices == count
+    monkeypatch.setenv("XLA_FLAGS", "")
+    with pytest.raises(RuntimeError, match="jax_num_cpu_devices"):  # the one case it acts on
+        runtime.configure(host_render=True)
+
+
 def test_on_host_runs_fresh_computations_on_the_cpu_device_whatever_the_default():
     """runtime.on_host (the trainer's fresh parameters): inside it, jitted and eager computations land on the
     host's CPU device even where the process's default device is another one (a GPU on a GPU host; here a

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from conftest import exit_code, truncated_dataset, write_manifest
 
+from sva_jax import runtime
 from sva_jax.data import generate, hdf5
 from sva_jax.sim import camera as camera_lib
 from sva_jax.suite import get_suite
@@ -183,18 +184,61 @@ def test_render_device_cpu_reaches_the_frame_renderer_and_renders_the_same_frame
     assert env.config.render_device == "cpu"
     default = harness.scene_env(tuple(scene_tasks), HW, True).frame_renderer()
     assert env.frame_renderer() is harness.scene_env(tuple(scene_tasks), HW, True, "cpu").frame_renderer() is default
-    assert default.device is None
+    assert default.devices is None
 
     ids = [i % len(scene_tasks) for i in range(3)]  # fewer worlds than a chunk: the padded path
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 3), env.task_batch(ids))
     poses = render_lib.Poses.from_data(state.data)
     monkeypatch.setattr(render_lib, "_platform", lambda device: "cpu" if device == "cpu" else None)
     pinned = render_lib.FrameRenderer(env.renderer, device="cpu")
-    assert pinned.device == jax.devices("cpu")[0] and pinned.chunk == render_lib.FRAME_CHUNK["cpu"]
+    assert pinned.devices == tuple(jax.devices("cpu")) and pinned.chunk == render_lib.FRAME_CHUNK["cpu"]
     np.testing.assert_array_equal(pinned.render(poses), default.render(poses))
     monkeypatch.undo()
     with pytest.raises(ValueError, match="render device must be 'default' or 'cpu', got 'tpu'"):
         render_lib.FrameRenderer(env.renderer, device="tpu")
+
+
+_HOST_RENDER = """
+import numpy as np
+from sva_jax import runtime
+runtime._accelerator_plugin = lambda: True  # as on a GPU machine: configure gives the CPU one device per core
+cores = runtime.host_device_count
+runtime.host_device_count = lambda: max(2, cores())  # two at least, whatever the test machine has
+runtime.configure(host_render=True)
+import jax
+from sva_jax.data import generate
+from sva_jax.sim import render as render_lib
+from sva_jax.suite import get_suite, scenes
+assert len(jax.local_devices(backend="cpu")) == runtime.host_device_count(), jax.local_devices(backend="cpu")
+(tasks,) = scenes(get_suite("tiny")).values()
+env = generate.demo_env(tasks, generate.GenerateConfig(suite="tiny", image_size=16))
+state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 11), env.task_batch([i % len(tasks) for i in range(11)]))
+poses = render_lib.Poses.from_data(state.data)
+default = render_lib.FrameRenderer(env.renderer)  # the default backend's first device alone
+render_lib._platform = lambda device: "cpu" if device == "cpu" else None  # pinned, as on a GPU machine
+spread = render_lib.FrameRenderer(env.renderer, device="cpu")
+n = len(spread.devices)
+assert spread.chunk % n == 0 and spread.chunk >= render_lib.FRAME_CHUNK["cpu"], (spread.chunk, n)
+a, b = spread.render(poses), default.render(poses)
+(arg,), _ = spread._executable.input_shardings  # each device gets its share of the chunk's frames
+for sh, spec in zip(jax.tree.leaves(arg), jax.tree.leaves(spread._spec)):
+    assert len(sh.device_set) == n and sh.shard_shape(spec.shape)[0] == spread.chunk // n, (sh, spec.shape)
+assert a.shape == (11, 16, 16, 3) and a.any()
+np.testing.assert_array_equal(a, b)
+print("devices", n, "chunk", spread.chunk)
+"""
+
+
+def test_host_render_spreads_frames_over_one_cpu_device_per_core_with_the_same_frames():
+    """--render-device cpu on a GPU machine: runtime.configure(host_render=True) gives JAX's CPU one device per
+    core and the frame program splits each chunk over all of them (11 frames: a padded chunk), frame for frame
+    what one device renders."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu", SVA_JAX_CACHE="0", PYTHONPATH=REPO)
+    env["XLA_FLAGS"] = runtime.cpu_xla_flags(env.get("XLA_FLAGS", ""))  # configure skips it "on a GPU machine"
+    proc = subprocess.run([sys.executable, "-c", _HOST_RENDER], capture_output=True, text=True, env=env, cwd=REPO,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert int(proc.stdout.split()[-3]) >= 2
 
 
 _COMPILE_RENDER = """

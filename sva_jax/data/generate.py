@@ -342,8 +342,8 @@ def generate(cfg: GenerateConfig, todo: dict[str, str | None] | None = None) -> 
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    runtime.configure()
     cfg = cli.parse(GenerateConfig, argv, prog="python -m sva_jax.data.generate")  # a bad flag: one error line, exit 2
+    runtime.configure(host_render=cfg.render_device == "cpu")
     with cli.exits_on(ValueError, KeyError):  # GenerateConfig.check, unknown suite
         cfg.check()
         tasks = get_suite(cfg.suite)

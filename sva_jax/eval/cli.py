@@ -178,8 +178,8 @@ def run(cfg: EvalConfig, policy=None) -> tuple[EvalResults, str]:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    runtime.configure()
     cfg = cli.parse(EvalConfig, argv, prog="python -m sva_jax.eval")
+    runtime.configure(host_render=cfg.render_device == "cpu")
     with cli.exits_on(EvalInputError):
         results, out = run(cfg)
     print(outputs.format_table(results.metrics))

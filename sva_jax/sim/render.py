@@ -643,9 +643,10 @@ def _platform(device: RenderDevice) -> str | None:
     return None if device == "default" or jax.default_backend() == "cpu" else "cpu"
 
 
-def _host_cpu():
+def _host_cpus() -> list:
+    """This process's CPU devices (one, or one per core: ``runtime.configure(host_render=True)``)."""
     try:
-        return jax.devices("cpu")[0]
+        return jax.local_devices(backend="cpu")
     except RuntimeError as err:  # JAX_PLATFORMS without cpu: that backend is never started
         raise ValueError(f"render device 'cpu' needs JAX's CPU backend, which is not started here "
                          f"(JAX_PLATFORMS={os.environ.get('JAX_PLATFORMS', '')!r}: add cpu) ({err})") from None
@@ -665,8 +666,12 @@ class FrameRenderer:
 
     def __init__(self, renderer: Renderer, chunk: int | None = None, device: RenderDevice = "default"):
         platform = _platform(device)
-        self.device = _host_cpu() if platform else None  # None: wherever JAX puts arrays
-        self.chunk = int(chunk or frame_chunk(platform))
+        # "cpu" on an accelerator machine: every CPU device of the process (runtime.configure(host_render=True)
+        # gives it one per core), a call's chunk split evenly over them (``chunk`` rounded up to a multiple of
+        # their number). None: wherever JAX puts arrays (the default backend's first device).
+        self.devices = tuple(_host_cpus()) if platform else None
+        n = len(self.devices) if self.devices else 1
+        self.chunk = -(-int(chunk or frame_chunk(platform)) // n) * n
         self.image_shape = (renderer.config.height, renderer.config.width, 3)
 
         def render_frames(poses: Poses) -> Array:  # a named program: jit(render_frames) in compile logs
@@ -674,9 +679,12 @@ class FrameRenderer:
 
         self.program = jax.jit(render_frames)
         self._spec = renderer.pose_spec(self.chunk)
-        if self.device is not None:  # compiled for, and fed on, that device
-            sharding = jax.sharding.SingleDeviceSharding(self.device)
-            self._spec = Poses(*(jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding) for x in self._spec))
+        self._sharding = None
+        if self.devices is not None:  # compiled for, and fed on, those devices: frames along the mesh's axis
+            mesh = jax.sharding.Mesh(np.asarray(self.devices), ("frames",))
+            self._sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("frames"))
+            self._spec = Poses(*(jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=self._sharding)
+                                 for x in self._spec))
         self._executable = None
         self._lock = threading.Lock()  # the steering page renders from request and worker threads
 
@@ -703,8 +711,8 @@ class FrameRenderer:
         previous = None
         for lo in range(0, n, self.chunk):
             part = Poses(*(_pad_rows(x[lo : lo + self.chunk], self.chunk) for x in poses))
-            if self.device is not None:
-                part = jax.device_put(part, self.device)
+            if self._sharding is not None:
+                part = jax.device_put(part, self._sharding)
             current = (lo, self._executable(part))
             if previous is not None:
                 _copy_chunk(out, *previous)
