@@ -75,6 +75,21 @@ def test_cache_holds_every_frame_of_every_demo_and_is_reused(files, vae_params, 
         assert all(np.array_equal(a[k], b[k]) for k in a)
 
 
+def test_cache_encodes_each_file_in_full_chunks_end_to_end(files, encode, tables):
+    """A file's frames are cut into chunks of ``batch`` across its demos' boundaries (only the file's last
+    chunk padded), not one padded chunk per demo."""
+    key, out = tables
+    calls = len(encode.calls)
+    fresh = latents.ensure(files, encode, key + "-again", HW, batch=16, progress=False)
+    made = encode.calls[calls:]
+    frames = [sum(len(v) for v in table.values()) for table in out]
+    assert made == [16] * sum(-(-n // 16) for n in frames)
+    per_demo = sum(-(-len(v) // 16) for table in out for v in table.values())
+    assert len(made) < per_demo  # the way it was: each demo's frames padded to a chunk of their own
+    for a, b in zip(out, fresh):
+        assert set(a) == set(b) and all(np.allclose(a[k], b[k], atol=1e-5) for k in a)
+
+
 def test_fingerprint_follows_the_vae_weights_config_and_size(vae_params):
     key = latents.fingerprint(vae_params, VAE, HW)
     assert key == latents.fingerprint(vae_params, VAE, HW)

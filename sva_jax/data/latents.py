@@ -87,7 +87,10 @@ def ensure(
     """The latent tables of ``paths`` (encoding and writing the missing ones), in the same order.
 
     ``encode``: uint8 frames (N, H, W, 3) -> moments (N, n, n, 2C); called on
-    chunks of at most ``batch`` frames, padded to ``batch`` (one compiled shape).
+    chunks of ``batch`` frames (one compiled shape) cut from all of a file's
+    frames end to end, so only a file's last chunk is padded (per demo, a
+    demo's 50-odd frames were padded to 256), and the next chunk is sent
+    while the last one's moments come back.
     """
     tables = []
     for path in paths:
@@ -95,24 +98,34 @@ def ensure(
         with hdf5.read_dataset(path) as ds:
             demos = list(ds.demos)
             if not _complete(out, demos):
-                table = {}
-                bar = tqdm(demos, desc=f"latents {os.path.basename(path)}", unit="demo", file=sys.stderr,
-                           disable=not progress)
-                for name in bar:
-                    n = ds.demos[name].num_samples
-                    frames = windows.resize_frames(ds.frames(name, np.arange(n)), image_hw)
-                    parts = []
-                    for lo in range(0, n, batch):
-                        chunk = frames[lo : lo + batch]
-                        pad = np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)])
-                        parts.append(np.asarray(encode(pad), np.float32)[: len(chunk)])
-                    table[name] = np.concatenate(parts)
+                lengths = [ds.demos[name].num_samples for name in demos]
+                frames = np.concatenate([windows.resize_frames(ds.frames(name, np.arange(n)), image_hw)
+                                         for name, n in zip(demos, lengths)])
+                moments = _encode_all(encode, frames, batch, f"latents {os.path.basename(path)}", progress)
+                table = dict(zip(demos, np.split(moments, np.cumsum(lengths)[:-1])))
                 os.makedirs(os.path.dirname(out), exist_ok=True)
                 with atomic_file(out) as tmp:
                     with open(tmp, "wb") as f:
                         np.savez(f, **table)
         tables.append(load(out))
     return tables
+
+
+def _encode_all(encode: Callable[[np.ndarray], np.ndarray], frames: np.ndarray, batch: int, desc: str,
+                progress: bool) -> np.ndarray:
+    """``encode`` of every frame, in chunks of ``batch`` (the last padded with copies of the last frame), one
+    chunk in flight while the previous one is copied back."""
+    n = len(frames)
+    parts, previous = [], None
+    for lo in tqdm(range(0, n, batch), desc=desc, unit="chunk", file=sys.stderr, disable=not progress):
+        chunk = frames[lo : lo + batch]
+        current = (len(chunk), encode(np.concatenate([chunk, np.repeat(chunk[-1:], batch - len(chunk), 0)])))
+        if previous is not None:
+            parts.append(np.asarray(previous[1], np.float32)[: previous[0]])
+        previous = current
+    if previous is not None:
+        parts.append(np.asarray(previous[1], np.float32)[: previous[0]])
+    return np.concatenate(parts)
 
 
 __all__ = ["fingerprint", "cache_path", "draw", "load", "ensure"]
