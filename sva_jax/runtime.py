@@ -121,7 +121,7 @@ def configure(host_render: bool = False) -> None:
     accelerator plugin is installed, JAX's CPU backend then gets one device per core
     (:func:`host_device_count`) and the frame program runs on all of them at once
     (``sim.render.FrameRenderer``): XLA:CPU spreads one program over cores poorly (on a 2-core CPU one device
-    rendered 63 frames/s with both cores and 41 with one, two devices 79; a 16-core GPU host's one device
+    rendered 63 frames/s with both cores and 41 with one, two devices 76-79; a 16-core GPU host's one device
     151: BUILD_NOTES.md, "Rendering on the host"). Nothing else changes, since every other
     program of those processes runs on the accelerator or on the first CPU device. Left alone where the user
     set the count (``jax_num_cpu_devices``, ``XLA_FLAGS``) and on a CPU-only install, whose default backend the
