@@ -119,6 +119,10 @@ class TrainConfig:
     log_every: int = 10
     checkpoint_every: int = 500
     sample_every: int = 0  # log decoded sample images every N steps (0: only at the end of a stage)
+    # Compile each stage's closing held-out probe while its steps run: the probe is run once, in a background
+    # thread, on a copy of the starting weights (its result dropped). auto: on an accelerator, whose host's cores
+    # are idle while the device trains (on a CPU the steps would pay for it); never with several processes.
+    warm_probe: Literal["auto", "on", "off"] = "auto"
     keep_checkpoints: int = 2
     max_steps_per_invocation: int = 0  # checkpoint and exit after this many steps (0: no limit); rerun with --resume
     time_limit_s: float = 0.0  # the same by wall-clock time of this invocation (0: no limit)

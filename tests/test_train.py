@@ -164,7 +164,8 @@ def test_resume_equals_uninterrupted(full_run, tmp_path):
     for name in ("config.json", "action_stats.json", "data.json", "vae"):  # the VAE stage as the full run left it
         src = os.path.join(cfg_full.run_dir, name)
         (shutil.copytree if os.path.isdir(src) else shutil.copy)(src, os.path.join(run_dir, name))
-    cfg = dataclasses.replace(cfg_full, run_dir=run_dir, resume=True, max_steps_per_invocation=2)
+    # With the closing probes warmed in a background thread (the GPU default; off on the CPU): the same result.
+    cfg = dataclasses.replace(cfg_full, run_dir=run_dir, resume=True, max_steps_per_invocation=2, warm_probe="on")
     first = trainer.train(cfg, progress=False)
     assert "stopped_early" in first and "pretrain" in first and "finetune" not in first
     assert checkpoint.stage_done(run_dir, "pretrain")["step"] == 2
@@ -181,6 +182,53 @@ def test_resume_equals_uninterrupted(full_run, tmp_path):
         for a, b in zip(jax.tree.leaves((state_a, ema_a)), jax.tree.leaves((state_b, ema_b))):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         assert extra_a["loader"] == extra_b["loader"]
+        warm = checkpoint.stage_done(run_dir, stage)["warm_probe"]
+        assert "error" not in warm and warm["seconds"] > 0, warm
+        assert "warm_probe" not in checkpoint.stage_done(cfg_full.run_dir, stage)  # auto: not on a CPU
+
+
+def test_warm_probe_only_on_one_device_of_an_accelerator_or_when_asked():
+    one, two = types.SimpleNamespace(devices=np.zeros(1)), types.SimpleNamespace(devices=np.zeros(2))
+    cfg = config_lib.preset("tiny")
+    assert jax.default_backend() == "cpu" and not trainer.warms_probe(cfg, one)  # auto: an accelerator's
+    assert trainer.warms_probe(dataclasses.replace(cfg, warm_probe="on"), one)
+    assert not trainer.warms_probe(dataclasses.replace(cfg, warm_probe="on"), two)  # collectives from two threads
+    assert not trainer.warms_probe(dataclasses.replace(cfg, warm_probe="off"), one)
+
+
+_PRECOMPILE_SCRIPT = """
+import json, sys
+from sva_jax import runtime
+runtime.configure()
+import jax
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # the tiny steps compile in under a second
+from sva_jax import config as config_lib
+from sva_jax.train import trainer
+with open(sys.argv[1]) as f:
+    cfg = config_lib.from_json(json.load(f))
+trainer.train(cfg, progress=False)
+"""
+
+
+def test_the_finetune_step_is_compiled_during_pretraining_and_loaded_from_the_cache(data_dir, tmp_path):
+    """warm_probe on (an accelerator's default) with the persistent cache on: the finetune step is compiled
+    in the background during pretraining, and finetune's own compile is a cache load of that program, not a
+    second entry; done.json says so."""
+    cfg = tiny_config(data_dir, str(tmp_path / "run"), warm_probe="on")
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(config_lib.to_json(cfg)))
+    cache = tmp_path / "cache"
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(cache), JAX_LOG_COMPILES="1")
+    env.pop("SVA_JAX_CACHE", None)
+    proc = subprocess.run([sys.executable, "-c", _PRECOMPILE_SCRIPT, str(path)], env=env, capture_output=True,
+                          text=True, timeout=900, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    done = checkpoint.stage_done(cfg.run_dir, "finetune")
+    assert done["precompiled"]["while"] == "pretrain" and "error" not in done["precompiled"], done["precompiled"]
+    assert "precompiled" not in checkpoint.stage_done(cfg.run_dir, "pretrain")  # the VAE's latent scale is in it
+    steps = sorted(p.name for p in cache.iterdir() if p.name.startswith("jit_step-"))
+    assert len(steps) == 3, steps  # vae, pretrain, finetune: finetune's compile found the precompiled one
+    assert "Persistent compilation cache hit for 'jit_step'" in proc.stderr
 
 
 def test_run_folder_rules(full_run):

@@ -33,7 +33,7 @@ from sva_jax.train import sharding
 
 # Fields that may differ between a run and the invocation that resumes it.
 RESUME_FREE_FIELDS = {"resume", "overwrite", "stage", "run_dir", "max_steps_per_invocation", "time_limit_s",
-                      "log_every", "checkpoint_every", "sample_every", "keep_checkpoints"}
+                      "log_every", "checkpoint_every", "sample_every", "keep_checkpoints", "warm_probe"}
 
 
 class RunFolderError(ValueError):

@@ -76,7 +76,7 @@ def leaf_spec(shape: tuple[int, ...], n: int, fsdp: bool) -> P:
 
 def state_sharding(tree: Any, mesh: Mesh, fsdp: bool) -> Any:
     n = mesh.devices.size
-    return jax.tree.map(lambda x: NamedSharding(mesh, leaf_spec(tuple(np.shape(x)), n, fsdp)), tree)
+    return jax.tree.map(lambda x: NamedSharding(mesh, leaf_spec(tuple(jax.numpy.shape(x)), n, fsdp)), tree)
 
 
 def global_batch(local: dict, mesh: Mesh) -> dict:

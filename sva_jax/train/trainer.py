@@ -15,6 +15,7 @@ import itertools
 import json
 import os
 import sys
+import threading
 import time
 from typing import Any, Callable
 
@@ -301,6 +302,7 @@ class StageContext:
     proprio_stats: windows.ActionStats | None = None  # --data.proprio's statistics (None without it)
     started: float = dataclasses.field(default_factory=time.perf_counter)
     steps_run: int = 0  # optimizer steps taken by this invocation, all stages together
+    precompiles: dict = dataclasses.field(default_factory=dict)  # stage -> (thread, info): _precompile_next
 
     def out_of_budget(self) -> bool:
         c = self.cfg
@@ -380,12 +382,17 @@ class _StageRun:
     prepare_s: dict = dataclasses.field(default_factory=dict)  # the prepare phase by part
     waits: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(WAITS, 0.0))  # in the step loop
     window_waits: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(WAITS, 0.0))
+    warm: threading.Thread | None = None  # the closing probe's warm-up (:func:`_warm_probe`) and what it did
+    warm_info: dict = dataclasses.field(default_factory=dict)
+    precompiled: dict | None = None  # this stage's step compiled ahead by the stage before (_precompile_next)
 
     @property
     def steps(self) -> int:
         return self.ctx.cfg.stage_config(self.stage).steps
 
     def close(self) -> None:
+        if self.warm is not None:
+            self.warm.join()
         self.ckpts.close()
         self.loader.close()
 
@@ -423,9 +430,7 @@ def _prepare_stage(ctx: StageContext, stage: str) -> _StageRun:
     if rows % n_dev or rows % n_proc:
         raise ValueError(f"{stage}: batch of {rows} windows does not split over {n_dev} devices / "
                          f"{n_proc} processes; choose a multiple of {n_dev}")
-    stage_key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), STAGES.index(stage))
-    sc = cfg.stage_config(stage)
-    tx, lr = optim.optimizer(sc, cfg.optim), optim.schedule(sc, cfg.optim)
+    stage_key, tx, lr = _stage_optimizer(cfg, stage)
     with runtime.on_host():  # fresh parameters and optimizer state built on the host, placed on the devices once
         key = jax.device_put(jax.random.fold_in(stage_key, 10**6), runtime.host_device())
         state = init_state(_initial_params(ctx, stage, program, key), tx)
@@ -445,6 +450,13 @@ def _prepare_stage(ctx: StageContext, stage: str) -> _StageRun:
     return _StageRun(ctx, stage, program, state, frozen, (state_sh, frozen_sh),
                      make_train_step(program.loss, tx, lr, cfg.optim, stage_key), loader, ckpts,
                      _held_out_probe(ctx, stage, program), prepare_s=parts)
+
+
+def _stage_optimizer(cfg: TrainConfig, stage: str) -> tuple[Array, Any, Any]:
+    """The stage's key (its train step's noise), optimizer and learning-rate schedule."""
+    sc = cfg.stage_config(stage)
+    key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), STAGES.index(stage))
+    return key, optim.optimizer(sc, cfg.optim), optim.schedule(sc, cfg.optim)
 
 
 def stage_loader(cfg: TrainConfig, program: programs.Program, stats: windows.ActionStats, batch_size: int,
@@ -480,22 +492,116 @@ def _restore(run: _StageRun) -> None:
         print(f"{run.stage}: resumed at step {run.start} from {run.ckpts.directory}", file=sys.stderr)
 
 
+def _jit_step(train_step: Callable, shardings: tuple, mesh: Any) -> Any:
+    """The jitted, sharded train step ``(state, frozen, batch) -> (state, metrics)``, the state donated."""
+    state_sh, frozen_sh = shardings
+    return runtime.jit_model(train_step, in_shardings=(state_sh, frozen_sh, sharding.batch_sharding(mesh)),
+                             out_shardings=(state_sh, sharding.replicated(mesh)), donate_argnums=(0,))
+
+
 def _compile(run: _StageRun) -> None:
-    """Compile the sharded step on the first batch; count its FLOPs."""
+    """Compile the sharded step on the first batch (from JAX's persistent cache where the stage before
+    compiled it already: :func:`_precompile_next`); count its FLOPs."""
     mesh = run.ctx.mesh
-    state_sh, frozen_sh = run.shardings
-    step_fn = runtime.jit_model(run.train_step, in_shardings=(state_sh, frozen_sh, sharding.batch_sharding(mesh)),
-                                out_shardings=(state_sh, sharding.replicated(mesh)), donate_argnums=(0,))
     run.first_batch = sharding.global_batch(run.program.model_inputs(next(run.loader)), mesh)
     t0 = time.perf_counter()
-    run.compiled = step_fn.lower(run.state, run.frozen, run.first_batch).compile()
+    ahead = run.ctx.precompiles.pop(run.stage, None)
+    if ahead is not None:
+        ahead[0].join()
+        run.precompiled = dict(ahead[1], waited_s=time.perf_counter() - t0)
+    run.compiled = _jit_step(run.train_step, run.shardings, mesh).lower(run.state, run.frozen,
+                                                                         run.first_batch).compile()
     run.compile_s = time.perf_counter() - t0
     run.flops = step_flops(run.train_step, run.state, run.frozen, run.first_batch)
+
+
+def precompiles_next(cfg: TrainConfig, mesh: Any) -> bool:
+    """Whether :func:`_precompile_next` runs: where the probe warm-up would (:func:`warms_probe`) and JAX's
+    persistent cache is on (``runtime.cache_dir``), the one way the compiled step reaches the next stage."""
+    return warms_probe(cfg, mesh) and runtime.cache_dir() is not None
+
+
+def _precompile_next(run: _StageRun) -> None:
+    """Compile the next stage's train step into JAX's persistent cache in a background thread while this
+    stage's steps run, so that its own compile is a cache load. Only a next stage whose frozen stages are all
+    done (pretrain -> finetune: the VAE's; the VAE -> pretrain step waits on the VAE's latent scale, a constant
+    of its program). From the inputs' shapes and shardings alone: the state as ``program.init`` makes it, the
+    first batch of a loader built as the stage will build it. Where the programs differ after all, the stage
+    compiles as before; the result is never the precompile's, only its executable. The seconds and any error
+    go into the next stage's done.json (``precompiled``)."""
+    ctx, cfg = run.ctx, run.ctx.cfg
+    later = [s for s in cfg.stages if STAGES.index(s) > STAGES.index(run.stage)]
+    if not later or ckpt_lib.stage_done(ctx.run_dir, later[0]) is not None:
+        return
+    stage = later[0]
+    needed = [s for s in cfg.family.frozen_stages if STAGES.index(s) < STAGES.index(stage)]
+    if any(ckpt_lib.stage_done(ctx.run_dir, s) is None for s in needed):
+        return
+    info: dict = {"while": run.stage}
+
+    def compile_next() -> None:
+        t = time.perf_counter()
+        try:
+            frozen, scale = _frozen_for(ctx, stage)
+            program = programs.build(cfg, stage, ctx.files, ctx.languages, scale)
+            key, tx, lr = _stage_optimizer(cfg, stage)
+            state = jax.eval_shape(lambda k: init_state(program.init(k), tx), key)
+            shardings = (sharding.state_sharding(state, ctx.mesh, cfg.fsdp),
+                         sharding.state_sharding(frozen, ctx.mesh, False))
+            tables = frame_latents(ctx, program, frozen) if program.cached_latents else None
+            with stage_loader(cfg, program, ctx.stats, program.windows_per_batch, _host_seed(cfg.seed, stage),
+                              tables, proprio_stats=ctx.proprio_stats) as loader:
+                batch = program.model_inputs(loader.batch_at({"epoch": 0, "position": 0}))
+            abstract = lambda tree, sh: jax.tree.map(
+                lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, sh)
+            batch_sh = jax.tree.map(lambda _: sharding.batch_sharding(ctx.mesh), batch)
+            step = _jit_step(make_train_step(program.loss, tx, lr, cfg.optim, key), shardings, ctx.mesh)
+            step.lower(abstract(state, shardings[0]), abstract(frozen, shardings[1]), abstract(batch, batch_sh)).compile()
+        except Exception as err:  # noqa: BLE001 - recorded; the stage's own compile reports a real problem
+            info["error"] = f"{type(err).__name__}: {err}"
+        info["seconds"] = time.perf_counter() - t
+
+    thread = threading.Thread(target=compile_next, name=f"precompile-{stage}", daemon=True)
+    ctx.precompiles[stage] = (thread, info)
+    thread.start()
+
+
+def warms_probe(cfg: TrainConfig, mesh: Any) -> bool:
+    """Whether :func:`_warm_probe` runs (``TrainConfig.warm_probe``): never on several devices, where the
+    probe's programs and the steps', launched from two threads, could reach the devices in different orders
+    and their collectives wait on each other."""
+    if mesh.devices.size > 1 or jax.process_count() > 1:
+        return False
+    return cfg.warm_probe == "on" or (cfg.warm_probe == "auto" and jax.default_backend() != "cpu")
+
+
+def _warm_probe(run: _StageRun) -> None:
+    """Run the stage's closing probe once in a background thread while the steps run, on a copy of the
+    starting EMA weights, so that its programs (a sampler each: 15-30 s of GPU compilation; the three stages'
+    closing probes took 77 s of the H100 recipe's training) are compiled when the stage ends. The result is
+    dropped; the warm-up's seconds and any error it met go into the stage's done.json (``warm_probe``): the
+    closing call raises such an error again, where it belongs."""
+    ema = jax.tree.map(jnp.copy, run.state["ema"])  # the steps donate the state's buffers
+
+    def probe() -> None:
+        t = time.perf_counter()
+        try:
+            run.probe(ema, run.frozen)
+        except Exception as err:  # noqa: BLE001 - recorded; the closing probe reports it
+            run.warm_info["error"] = f"{type(err).__name__}: {err}"
+        run.warm_info["seconds"] = time.perf_counter() - t
+
+    run.warm = threading.Thread(target=probe, name=f"warm-{run.stage}-probe", daemon=True)
+    run.warm.start()
 
 
 def _train_steps(run: _StageRun) -> None:
     """The loop: step, then log, sample, checkpoint and stop on budget as the config says."""
     ctx, cfg, ckpts = run.ctx, run.ctx.cfg, run.ckpts
+    if run.start < run.steps and warms_probe(cfg, ctx.mesh):
+        _warm_probe(run)
+    if run.start < run.steps and precompiles_next(cfg, ctx.mesh):
+        _precompile_next(run)
     bar = tqdm(total=run.steps, initial=run.start, desc=run.stage, unit="step", file=sys.stderr,
                disable=not ctx.progress or jax.process_index() != 0)
     pending = None  # metrics of the previous step, checked one step late so dispatch never stalls
@@ -581,6 +687,8 @@ def _finish_stage(run: _StageRun) -> dict:
     """Held-out metrics and samples of the final EMA weights, logged and written to the stage's done.json."""
     ctx, stage = run.ctx, run.stage
     t = time.perf_counter()
+    if run.warm is not None:  # still compiling: wait for it rather than compile the same programs again
+        run.warm.join()
     metrics, samples = run.probe(run.state["ema"], run.frozen)
     info: dict = {"step": run.steps, "compile_s": run.compile_s, "train": run.last_logged, "metrics": metrics,
                   "flops_per_step": run.flops, "devices": ctx.mesh.devices.size,
@@ -590,6 +698,10 @@ def _finish_stage(run: _StageRun) -> dict:
     # This invocation's wall time by phase (a resumed stage: its last invocation's) and the step loop's waits.
     info["wall_s"] = {**run.wall_s, "finish": time.perf_counter() - t}
     info["prepare_s"] = dict(run.prepare_s)
+    if run.warm is not None:
+        info["warm_probe"] = dict(run.warm_info)
+    if run.precompiled is not None:
+        info["precompiled"] = run.precompiled
     info["wait_s"] = dict(run.waits)
     if ctx.logger:
         ctx.logger.log_json(f"stage/{stage}", info, step=run.steps)
@@ -665,6 +777,8 @@ def train(cfg: TrainConfig, progress: bool = True, devices: list | None = None) 
             m = results[stage].get("metrics", {})
             print(f"{stage}: done at step {results[stage]['step']}  " +
                   "  ".join(f"{k}={v:.4g}" for k, v in m.items() if isinstance(v, float)), file=sys.stderr)
+        for thread, _ in ctx.precompiles.values():  # a stage stopped early: its next one's precompile
+            thread.join()
     except BaseException:
         if logger:
             logger.close()  # keep what was logged up to the failure: it explains the failure
