@@ -212,7 +212,8 @@ from sva_jax.suite import get_suite, scenes
 assert len(jax.local_devices(backend="cpu")) == runtime.host_device_count(), jax.local_devices(backend="cpu")
 (tasks,) = scenes(get_suite("tiny")).values()
 env = generate.demo_env(tasks, generate.GenerateConfig(suite="tiny", image_size=16))
-state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 11), env.task_batch([i % len(tasks) for i in range(11)]))
+ids = [i % len(tasks) for i in range(11)]
+state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 11), env.task_batch(ids))
 poses = render_lib.Poses.from_data(state.data)
 default = render_lib.FrameRenderer(env.renderer)  # the default backend's first device alone
 render_lib._platform = lambda device: "cpu" if device == "cpu" else None  # pinned, as on a GPU machine

@@ -556,7 +556,8 @@ def _precompile_next(run: _StageRun) -> None:
                 lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, sh)
             batch_sh = jax.tree.map(lambda _: sharding.batch_sharding(ctx.mesh), batch)
             step = _jit_step(make_train_step(program.loss, tx, lr, cfg.optim, key), shardings, ctx.mesh)
-            step.lower(abstract(state, shardings[0]), abstract(frozen, shardings[1]), abstract(batch, batch_sh)).compile()
+            step.lower(abstract(state, shardings[0]), abstract(frozen, shardings[1]),
+                       abstract(batch, batch_sh)).compile()
         except Exception as err:  # noqa: BLE001 - recorded; the stage's own compile reports a real problem
             info["error"] = f"{type(err).__name__}: {err}"
         info["seconds"] = time.perf_counter() - t
