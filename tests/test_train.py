@@ -210,11 +210,16 @@ trainer.train(cfg, progress=False)
 """
 
 
-def test_the_finetune_step_is_compiled_during_pretraining_and_loaded_from_the_cache(data_dir, tmp_path):
+def test_the_finetune_step_is_compiled_during_pretraining_and_loaded_from_the_cache(full_run, tmp_path):
     """warm_probe on (an accelerator's default) with the persistent cache on: the finetune step is compiled
     in the background during pretraining, and finetune's own compile is a cache load of that program, not a
-    second entry; done.json says so."""
-    cfg = tiny_config(data_dir, str(tmp_path / "run"), warm_probe="on")
+    second entry; done.json says so. The VAE stage is the shared run's."""
+    cfg_full, _ = full_run
+    cfg = dataclasses.replace(cfg_full, run_dir=str(tmp_path / "run"), resume=True, warm_probe="on")
+    os.makedirs(cfg.run_dir)
+    for name in ("config.json", "action_stats.json", "data.json", "vae"):
+        src = os.path.join(cfg_full.run_dir, name)
+        (shutil.copytree if os.path.isdir(src) else shutil.copy)(src, os.path.join(cfg.run_dir, name))
     path = tmp_path / "config.json"
     path.write_text(json.dumps(config_lib.to_json(cfg)))
     cache = tmp_path / "cache"
@@ -227,7 +232,7 @@ def test_the_finetune_step_is_compiled_during_pretraining_and_loaded_from_the_ca
     assert done["precompiled"]["while"] == "pretrain" and "error" not in done["precompiled"], done["precompiled"]
     assert "precompiled" not in checkpoint.stage_done(cfg.run_dir, "pretrain")  # the VAE's latent scale is in it
     steps = sorted(p.name for p in cache.iterdir() if p.name.startswith("jit_step-"))
-    assert len(steps) == 3, steps  # vae, pretrain, finetune: finetune's compile found the precompiled one
+    assert len(steps) == 2, steps  # pretrain, finetune: finetune's compile found the precompiled one
     assert "Persistent compilation cache hit for 'jit_step'" in proc.stderr
 
 
