@@ -114,6 +114,21 @@ def host_device_count() -> int:
         return os.cpu_count() or 1
 
 
+def _host_devices(n: int) -> None:
+    """JAX's CPU backend with ``n`` devices, unless the user chose a count or the backends are up already
+    (then the host renders on one device, as it did before: slower, not wrong)."""
+    import jax
+
+    current = getattr(jax.config, "jax_num_cpu_devices", None)
+    if current is None:  # a JAX without the option: XLA's own flag, read when the CPU client starts
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{HOST_DEVICE_FLAG}={n}".strip()
+    elif current < 0:  # the user's own count wins
+        try:
+            jax.config.update("jax_num_cpu_devices", n)
+        except RuntimeError:  # "should be updated before backends are initialized"
+            pass
+
+
 def configure(host_render: bool = False) -> None:
     """Apply the settings above to this process (call before any JAX computation).
 
@@ -131,10 +146,7 @@ def configure(host_render: bool = False) -> None:
     if not accelerator:
         os.environ["XLA_FLAGS"] = cpu_xla_flags(os.environ.get("XLA_FLAGS", ""))
     if host_render and accelerator and HOST_DEVICE_FLAG not in os.environ.get("XLA_FLAGS", ""):
-        import jax
-
-        if jax.config.jax_num_cpu_devices < 0:  # the user's own count wins
-            jax.config.update("jax_num_cpu_devices", host_device_count())
+        _host_devices(host_device_count())
     folder = cache_dir()
     if folder is None:
         return

@@ -302,20 +302,26 @@ def test_configure_leaves_xla_flags_alone_with_a_gpu_plugin(monkeypatch):
 
 def test_configure_host_render_leaves_the_cpu_device_count_alone_where_it_must(monkeypatch):
     """Only where an accelerator plugin is installed and the user has not set the count: on a CPU-only install
-    the CPU is the default backend (the trainer's mesh would see every device). JAX's backends are up in this
-    process, so an attempted update would raise."""
+    the CPU is the default backend (the trainer's mesh would see every device). Too late (JAX's backends are
+    up, as in this process) it leaves the count alone rather than fail: the host renders on one device."""
     jax.devices()
     count = jax.config.jax_num_cpu_devices
     monkeypatch.setenv("SVA_JAX_CACHE", "0")
+    attempts = []
+    monkeypatch.setattr(runtime, "_host_devices", attempts.append)
     monkeypatch.setattr(runtime, "_accelerator_plugin", lambda: False)
     runtime.configure(host_render=True)
     monkeypatch.setattr(runtime, "_accelerator_plugin", lambda: True)
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=3")
     runtime.configure(host_render=True)
-    assert jax.config.jax_num_cpu_devices == count
+    runtime.configure(host_render=False)
+    assert attempts == []
     monkeypatch.setenv("XLA_FLAGS", "")
-    with pytest.raises(RuntimeError, match="jax_num_cpu_devices"):  # the one case it acts on
-        runtime.configure(host_render=True)
+    runtime.configure(host_render=True)  # the one case it acts on
+    assert attempts == [runtime.host_device_count()]
+    monkeypatch.undo()
+    runtime._host_devices(3)  # backends up: no error, nothing changed
+    assert jax.config.jax_num_cpu_devices == count
 
 
 def test_on_host_runs_fresh_computations_on_the_cpu_device_whatever_the_default():
