@@ -119,9 +119,10 @@ class TrainConfig:
     log_every: int = 10
     checkpoint_every: int = 500
     sample_every: int = 0  # log decoded sample images every N steps (0: only at the end of a stage)
-    # Compile each stage's closing held-out probe while its steps run: the probe is run once, in a background
-    # thread, on a copy of the starting weights (its result dropped). auto: on an accelerator, whose host's cores
-    # are idle while the device trains (on a CPU the steps would pay for it); never with several processes.
+    # Compile what comes next while a stage's steps run, in background threads: its closing held-out probe (run
+    # once on a copy of the starting weights, the result dropped) and, during pretraining, the finetune step
+    # (into the persistent cache). auto: on an accelerator, whose host's cores are idle while the device trains
+    # (on a CPU the steps would pay for it); never with several devices or processes. Results are unchanged.
     warm_probe: Literal["auto", "on", "off"] = "auto"
     keep_checkpoints: int = 2
     max_steps_per_invocation: int = 0  # checkpoint and exit after this many steps (0: no limit); rerun with --resume
