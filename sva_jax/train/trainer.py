@@ -312,13 +312,18 @@ class StageContext:
 
 def _frozen_for(ctx: StageContext, stage: str) -> tuple[dict, float | None]:
     """The family's frozen earlier stages (EMA weights) and, after the vae stage, its latent scale."""
-    needed = [s for s in ctx.cfg.family.frozen_stages if STAGES.index(s) < STAGES.index(stage)]
+    needed = _frozen_stages(ctx.cfg, stage)
     for s in needed:
         if ckpt_lib.stage_done(ctx.run_dir, s) is None:
             raise ckpt_lib.RunFolderError(f"{ctx.run_dir}: stage {stage!r} needs a finished {s!r} stage "
                                           f"(run --stage {s}, or --stage all)")
     scale = ckpt_lib.vae_latent_scale(ctx.run_dir) if "vae" in needed else None
     return {s: ckpt_lib.final_ema(ctx.run_dir, s)[0] for s in needed}, scale
+
+
+def _frozen_stages(cfg: TrainConfig, stage: str) -> list[str]:
+    """The stages before ``stage`` whose weights it uses frozen (the VAE's, for the latent families)."""
+    return [s for s in cfg.family.frozen_stages if STAGES.index(s) < STAGES.index(stage)]
 
 
 def frame_latents(ctx: StageContext, program: programs.Program, frozen: Any) -> list[dict]:
@@ -534,8 +539,7 @@ def _precompile_next(run: _StageRun) -> None:
     if not later or ckpt_lib.stage_done(ctx.run_dir, later[0]) is not None:
         return
     stage = later[0]
-    needed = [s for s in cfg.family.frozen_stages if STAGES.index(s) < STAGES.index(stage)]
-    if any(ckpt_lib.stage_done(ctx.run_dir, s) is None for s in needed):
+    if any(ckpt_lib.stage_done(ctx.run_dir, s) is None for s in _frozen_stages(cfg, stage)):
         return
     info: dict = {"while": run.stage}
 
@@ -599,10 +603,11 @@ def _warm_probe(run: _StageRun) -> None:
 def _train_steps(run: _StageRun) -> None:
     """The loop: step, then log, sample, checkpoint and stop on budget as the config says."""
     ctx, cfg, ckpts = run.ctx, run.ctx.cfg, run.ckpts
-    if run.start < run.steps and warms_probe(cfg, ctx.mesh):
-        _warm_probe(run)
-    if run.start < run.steps and precompiles_next(cfg, ctx.mesh):
-        _precompile_next(run)
+    if run.start < run.steps:  # compile what comes next while the device trains, where that pays
+        if warms_probe(cfg, ctx.mesh):
+            _warm_probe(run)
+        if precompiles_next(cfg, ctx.mesh):
+            _precompile_next(run)
     bar = tqdm(total=run.steps, initial=run.start, desc=run.stage, unit="step", file=sys.stderr,
                disable=not ctx.progress or jax.process_index() != 0)
     pending = None  # metrics of the previous step, checked one step late so dispatch never stalls
