@@ -9,11 +9,21 @@ step under the process's flags alone (plain ``jax.jit``), as it was compiled bef
 same program (no options there). Each variant is lowered and compiled with JAX's persistent cache off, then
 run once on the same random batch, whose loss and gradient norm must agree. Appends one row per
 (model, variant) to the list at --out.
+
+``--option-sets`` adds one variant per set of XLA options given to this program alone on top of the
+trainer's (``key=value[,key=value]``), to try what a compiler option buys and costs on a GPU:
+
+    python -m experiments.step_compile --preset gpu --variants model_options \
+        --option-sets xla_gpu_enable_triton_gemm=false xla_gpu_autotune_level=0 --timed-steps 20
+
+``--timed-steps N`` then times N further steps of each variant (the state fed back), so an option that
+compiles faster but gives slower kernels shows as a larger ``step_ms``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -28,8 +38,34 @@ class Args:
     preset: str = "gpu"
     models: tuple[Literal["sva", "uva", "dp", "dp_tr"], ...] = ("sva",)
     variants: tuple[Literal["model_options", "process_flags"], ...] = ("model_options", "process_flags")
+    # more variants: XLA options for this program on top of the trainer's, each "key=value[,key=value]"
+    option_sets: tuple[str, ...] = ()
+    timed_steps: int = 0  # steps timed after the first run of each variant (0: none)
     batch_size: int | None = None  # default: the preset's finetune batch
     out: str | None = None
+
+
+def parse_options(text: str) -> dict:
+    """``"a=true,b=0"`` -> ``{"a": True, "b": 0}`` (booleans, integers, floats, else strings); ValueError
+    naming the item that is not ``key=value``."""
+    options = {}
+    for item in text.split(","):
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise ValueError(f"{item!r} is not key=value")
+        value = value.strip()
+        if value.lower() in ("true", "false"):
+            options[key.strip()] = value.lower() == "true"
+            continue
+        for kind in (int, float):
+            try:
+                options[key.strip()] = kind(value)
+                break
+            except ValueError:
+                pass
+        else:
+            options[key.strip()] = value
+    return options
 
 
 def main(argv: Sequence[str] | None = None) -> list:
@@ -37,6 +73,14 @@ def main(argv: Sequence[str] | None = None) -> list:
     rows = cli.resume_json(a.out, {}, "a JSON list of step-compile rows") or []  # a rerun appends
     if not isinstance(rows, list):
         cli.fail(f"{a.out}: not a JSON list of step-compile rows (a {type(rows).__name__})")
+    if a.timed_steps < 0:
+        cli.fail("--timed-steps: must be >= 0")
+    extra = {}
+    for text in a.option_sets:
+        try:
+            extra[text] = parse_options(text)
+        except ValueError as e:
+            cli.fail(f"--option-sets: {e}")
     os.environ["SVA_JAX_CACHE"] = "0"
     from sva_jax import runtime
 
@@ -46,21 +90,44 @@ def main(argv: Sequence[str] | None = None) -> list:
     from sva_jax import bench
 
     for model in a.models:
-        for variant in a.variants:
+        for variant in (*a.variants, *extra):
             inputs = bench.step_inputs(bench.ModelBench(preset=a.preset, model=model, batch_size=a.batch_size,
                                                         inference_steps=1))  # inference steps: sampling only
-            jit = runtime.jit_model if variant == "model_options" else jax.jit
+            if variant == "process_flags":
+                jit, options = functools.partial(jax.jit, donate_argnums=(0,)), None  # the state, as the trainer
+            else:
+                options = {**(runtime.model_compiler_options() or {}), **extra.get(variant, {})} or None
+                jit = functools.partial(runtime.jit_model, compiler_options=extra.get(variant), donate_argnums=(0,))
             t = time.perf_counter()
             lowered = jit(inputs.train_step).lower(inputs.state, inputs.frozen, inputs.batch)
             lower_s = time.perf_counter() - t
-            compiled = lowered.compile()
+            try:
+                compiled = lowered.compile()
+            except Exception as e:  # an option this XLA build does not know: say so, go on with the next
+                if variant not in extra:
+                    raise
+                row = {"preset": a.preset, "model": model, "variant": variant, "compiler_options": options,
+                       "error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
+                print(json.dumps(row), flush=True)
+                rows.append(row)
+                if a.out:
+                    io.write_json(a.out, rows, indent=2)
+                continue
             compile_s = time.perf_counter() - t - lower_s
-            _, metrics = compiled(inputs.state, inputs.frozen, inputs.batch)
+            state, metrics = compiled(inputs.state, inputs.frozen, inputs.batch)
+            loss, grad_norm = float(metrics["loss"]), float(metrics["grad_norm"])
+            step_ms = None
+            if a.timed_steps:
+                t = time.perf_counter()
+                for _ in range(a.timed_steps):
+                    state, metrics = compiled(state, inputs.frozen, inputs.batch)
+                jax.block_until_ready(metrics)
+                step_ms = round((time.perf_counter() - t) / a.timed_steps * 1e3, 2)
             row = {"preset": a.preset, "model": model, "variant": variant, "device": jax.devices()[0].device_kind,
                    "jax": jax.__version__, "host_cores": os.cpu_count(), "batch_size": inputs.cfg.finetune.batch_size,
-                   "compiler_options": runtime.model_compiler_options() if variant == "model_options" else None,
-                   "lower_s": round(lower_s, 2), "compile_s": round(compile_s, 2), "loss": float(metrics["loss"]),
-                   "grad_norm": float(metrics["grad_norm"]), "xla_flags": os.environ.get("XLA_FLAGS", "")}
+                   "compiler_options": options, "lower_s": round(lower_s, 2), "compile_s": round(compile_s, 2),
+                   "loss": loss, "grad_norm": grad_norm, "timed_steps": a.timed_steps, "step_ms": step_ms,
+                   "xla_flags": os.environ.get("XLA_FLAGS", "")}
             print(json.dumps(row), flush=True)
             rows.append(row)
             if a.out:

@@ -107,10 +107,24 @@ def test_step_compile_experiment_records_the_step_with_its_options(tmp_path, mon
     out = tmp_path / "compile.json"
     out.write_text(json.dumps([{"earlier": "row"}]))
     step_compile.main(["--preset", "tiny", "--models", "dp", "--batch-size", "2", "--variants", "model_options",
-                       "--out", str(out)])
+                       "--option-sets", "xla_no_such_option=1", "--timed-steps", "2", "--out", str(out)])
     rows = json.loads(out.read_text())
-    assert rows[0] == {"earlier": "row"} and len(rows) == 2  # appended to what was there
+    assert rows[0] == {"earlier": "row"} and len(rows) == 3  # appended to what was there
     row = rows[1]
     assert (row["model"], row["variant"], row["batch_size"]) == ("dp", "model_options", 2)
     assert row["compiler_options"] == {"xla_cpu_use_fusion_emitters": True}
     assert row["compile_s"] > 0 and row["loss"] > 0 and row["grad_norm"] > 0
+    assert row["timed_steps"] == 2 and row["step_ms"] > 0
+    # an option set is compiled on top of the trainer's options; one XLA does not know is a row with its error
+    bad = rows[2]
+    assert bad["compiler_options"] == {"xla_cpu_use_fusion_emitters": True, "xla_no_such_option": 1}
+    assert "xla_no_such_option" in bad["error"] and "compile_s" not in bad
+
+
+def test_step_compile_option_sets_parse_as_typed_values():
+    from experiments import step_compile
+
+    assert step_compile.parse_options("a=true,b=0,c=2.5,d=x") == {"a": True, "b": 0, "c": 2.5, "d": "x"}
+    for text in ("a", "a=", "=1", "a=1,,b=2"):
+        with pytest.raises(ValueError, match="is not key=value"):
+            step_compile.parse_options(text)

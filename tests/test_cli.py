@@ -162,3 +162,13 @@ def test_step_compile_refuses_a_results_file_it_cannot_append_to(text, names, tm
     out.write_text(text)
     assert names in refused_in_one_line(step_compile.main, ["--preset", "tiny", "--out", str(out)], capsys)
     assert out.read_text() == text  # refused before anything is compiled or written
+
+
+def test_step_compile_refuses_an_option_set_that_is_not_key_value(tmp_path, capsys):
+    from experiments import step_compile
+
+    out = tmp_path / "step_compile.json"
+    line = refused_in_one_line(step_compile.main, ["--preset", "tiny", "--option-sets", "xla_a=1,xla_b",
+                                                   "--out", str(out)], capsys)
+    assert "--option-sets: 'xla_b' is not key=value" in line
+    assert not out.exists()  # refused before anything is compiled or written
