@@ -9,6 +9,12 @@ final metrics, compile time and throughput), ``MODEL/config.json`` and ``gpu_ses
 timestamped lines). Nothing is computed here that the tools did not measure: the document copies their
 numbers and adds a per-model summary of the headline ones (success with its interval, trace error, action
 MSE) so that README rows can be checked against it.
+
+Each evaluation's open-loop windows (``MODEL/eval/TRACES/open_loop_windows.json``: where each window is and
+its own action MSE, PSNR, SSIM) are kept too, so models scored on the same windows can be compared window
+by window later; where two models of the session were (equal window digests), ``paired_open_loop`` has the
+difference of their action MSE with a paired bootstrap interval (``experiments.open_loop``'s), which is
+tighter than the two models' own intervals side by side.
 """
 
 from __future__ import annotations
@@ -77,6 +83,24 @@ def elapsed(lines: Sequence[str]) -> dict:
     return {"from": lines[0][9:], "seconds": out} if lines else {}
 
 
+def paired(doc: dict) -> dict:
+    """``{"TRACES": {"B-A": difference}}`` for each pair of the session's models scored on the same windows."""
+    from experiments.open_loop import paired_difference
+
+    out: dict = {}
+    models = sorted(doc["models"])
+    for i, a in enumerate(models):
+        for b in models[i + 1:]:
+            for traces, wa in doc["models"][a].get("open_loop_windows", {}).items():
+                wb = doc["models"][b].get("open_loop_windows", {}).get(traces)
+                if wb is None or wa["digest"] != wb["digest"]:
+                    continue
+                diff = paired_difference(wa["windows"], wb["windows"])
+                if diff is not None:
+                    out.setdefault(traces, {})[f"{b}-{a}"] = {"digest": wa["digest"], **diff}
+    return out
+
+
 def report(session: str) -> dict:
     """Everything under ``session`` the report holds (see the module docstring)."""
     if not os.path.isdir(os.path.join(session, "results")):
@@ -101,9 +125,15 @@ def report(session: str) -> dict:
             metrics = _load(path)
             entry["eval"][traces] = metrics
             entry["summary"][traces] = summary(metrics)
+            windows = os.path.join(model_dir, "eval", traces, "open_loop_windows.json")
+            if os.path.isfile(windows):
+                entry.setdefault("open_loop_windows", {})[traces] = _load(windows)
         doc["models"][model] = entry
     if not doc["models"]:
         raise SessionError(f"{session}: no MODEL/config.json (no model trained in this session)")
+    pairs = paired(doc)
+    if pairs:
+        doc["paired_open_loop"] = pairs
     return doc
 
 
@@ -117,6 +147,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         for traces, s in entry["summary"].items():
             print(f"{model} --traces {traces}: success {s['success']} {s['success_ci95']}, "
                   f"trace error {s['trace_error_px']}, action mse {s.get('action_mse')}")
+    for traces, diffs in doc.get("paired_open_loop", {}).items():
+        for name, d in diffs.items():
+            print(f"--traces {traces}: action mse {name} {d['mean']:+.4f} {d['ci']} over {d['windows']} windows")
     print(f"wrote {cfg.out}")
 
 

@@ -400,6 +400,8 @@ def test_gpu_session_script_trains_evaluates_and_resumes_on_the_tiny_preset(data
     assert list(seconds.values()) == sorted(seconds.values()) and "train sva: done" in seconds
     assert session_report.elapsed(["23:59:58 a", "00:00:03 b"])["seconds"] == {"a": 0, "b": 5}
     assert doc["models"]["sva"]["summary"]["held_out"]["episodes"] == len(TASKS)
+    kept = doc["models"]["sva"]["open_loop_windows"]["held_out"]  # each window's own values, for pairing later
+    assert len(kept["windows"]) == 8 and kept["digest"] == metrics["metrics"]["open_loop"]["window_selection"]["digest"]
     assert doc["models"]["sva"]["eval"]["held_out"]["config"]["render_device"] == "cpu"
     assert set(doc["generate"]["tasks"]) == {t.name for t in TASKS}  # the data's report came back with the results
 

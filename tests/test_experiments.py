@@ -242,3 +242,27 @@ def test_variants_run_in_separate_sessions_end_in_one_table(cfg, plot_calls):
     assert [c.model for c, _ in again.trained] == ["uva", "dp"]
     with pytest.raises(ValueError, match=r"steerability.json: header.seeds per trace: 3 there, 1 here"):
         run(dataclasses.replace(cfg, eval_seeds=1), steer, StandIns().train, StandIns().eval)
+
+
+def test_session_report_pairs_models_scored_on_the_same_windows():
+    """Two models of one session on the same open-loop windows get their MSE difference with a paired
+    interval; a model scored on other windows (another digest) is not paired with them."""
+    from experiments import session_report
+
+    rng = np.random.default_rng(0)
+
+    def windows(mse, digest):
+        return {"digest": digest, "windows": [{"file": "f.hdf5", "demo": f"demo_{i}", "t": i, "trace_span": [0, 9],
+                                               "action_mse": float(m), "action_steps": 16} for i, m in enumerate(mse)]}
+
+    a = rng.uniform(0.01, 0.05, 40)
+    noise = rng.normal(0, 0.002, 40)
+    doc = {"models": {"dp_tr": {"open_loop_windows": {"held_out": windows(a, "d1")}},
+                      "sva": {"open_loop_windows": {"held_out": windows(a - 0.01 + noise, "d1")}},
+                      "uva": {"open_loop_windows": {"held_out": windows(a - 0.02, "d2")}}}}
+    pairs = session_report.paired(doc)
+    assert set(pairs) == {"held_out"} and set(pairs["held_out"]) == {"sva-dp_tr"}
+    d = pairs["held_out"]["sva-dp_tr"]
+    assert d["windows"] == 40 and d["digest"] == "d1"
+    assert d["ci"][0] < d["mean"] < d["ci"][1] < 0  # B below A, the interval excluding 0
+    assert abs(d["mean"] - (-0.01 + noise.mean())) < 1e-9
