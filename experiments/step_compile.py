@@ -41,6 +41,7 @@ class Args:
     # more variants: XLA options for this program on top of the trainer's, each "key=value[,key=value]"
     option_sets: tuple[str, ...] = ()
     timed_steps: int = 0  # steps timed after the first run of each variant (0: none)
+    train_flags: str = ""  # training flags on top of the preset, with "=": --train-flags="--sva.transformer.dropout 0"
     batch_size: int | None = None  # default: the preset's finetune batch
     out: str | None = None
 
@@ -92,6 +93,7 @@ def main(argv: Sequence[str] | None = None) -> list:
     for model in a.models:
         for variant in (*a.variants, *extra):
             inputs = bench.step_inputs(bench.ModelBench(preset=a.preset, model=model, batch_size=a.batch_size,
+                                                        train_flags=a.train_flags,
                                                         inference_steps=1))  # inference steps: sampling only
             if variant == "process_flags":
                 jit, options = functools.partial(jax.jit, donate_argnums=(0,)), None  # the state, as the trainer
@@ -127,6 +129,7 @@ def main(argv: Sequence[str] | None = None) -> list:
                    "jax": jax.__version__, "host_cores": os.cpu_count(), "batch_size": inputs.cfg.finetune.batch_size,
                    "compiler_options": options, "lower_s": round(lower_s, 2), "compile_s": round(compile_s, 2),
                    "loss": loss, "grad_norm": grad_norm, "timed_steps": a.timed_steps, "step_ms": step_ms,
+                   "train_flags": a.train_flags,
                    "xla_flags": os.environ.get("XLA_FLAGS", "")}
             print(json.dumps(row), flush=True)
             rows.append(row)

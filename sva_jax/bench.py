@@ -29,6 +29,7 @@ import dataclasses
 import os
 import platform
 import re
+import shlex
 import sys
 import time
 from typing import Any, Literal, NamedTuple
@@ -204,6 +205,10 @@ class ModelBench:
     # SVA / UVA: the video head on every window, as if any window could lack actions (the step's cost before
     # sample_modes put the video modes first), for a before / after on one machine
     full_video_head: bool = False
+    # training flags on top of the preset, as `python -m sva_jax.train` takes them, for a before / after of a
+    # model option in one call; given with "=" (the value starts with "--"):
+    # --train-flags="--sva.transformer.attention cudnn"
+    train_flags: str = ""
     profile_steps: int = 0  # train steps traced with jax.profiler, summarized into the JSON's "profile" (0: none)
     profile_dir: str | None = None  # where the raw trace goes (default: a temporary folder, removed after)
     top_ops: int = 40  # rows of the profile's per-op and per-kernel tables
@@ -306,6 +311,8 @@ def step_inputs(b: ModelBench) -> StepInputs:
     from sva_jax.train import optim, programs, trainer
 
     cfg = config_lib.preset(b.preset, model=b.model, latent_cache=b.latent_cache)
+    if b.train_flags:
+        cfg = cli.parse(config_lib.TrainConfig, shlex.split(b.train_flags), default=cfg, prog="--train-flags")
     inf = {"num_inference_steps": b.inference_steps}
     cfg = dataclasses.replace(
         cfg,
@@ -367,7 +374,7 @@ def bench_models(b: ModelBench) -> dict:
     results: dict = {
         "device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
         "preset": b.preset, "model": b.model, "bf16": cfg.bf16, "params": n_params,
-        "latent_cache": program.cached_latents, "full_video_head": b.full_video_head,
+        "latent_cache": program.cached_latents, "full_video_head": b.full_video_head, "train_flags": b.train_flags,
         "train": {"batch_size": n, "step_s": step_s, "samples_per_s": n / step_s, "compile_s": compile_s,
                   "flops_per_step": flops, "mfu": (flops / step_s / peak) if flops and peak else None,
                   "loss": float(m["loss"])},

@@ -151,6 +151,9 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.sample_every < 0:
             raise ValueError(f"TrainConfig.sample_every must be >= 0, got {self.sample_every}")
+        if self.sva.transformer.attention == "cudnn" and not self.bf16:
+            raise ValueError("TrainConfig.sva.transformer.attention='cudnn' needs --bf16: cuDNN's fused attention "
+                             "takes no float32")
 
     # -- derived, one place each
     @property

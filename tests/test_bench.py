@@ -128,3 +128,15 @@ def test_step_compile_option_sets_parse_as_typed_values():
     for text in ("a", "a=", "=1", "a=1,,b=2"):
         with pytest.raises(ValueError, match="is not key=value"):
             step_compile.parse_options(text)
+
+
+def test_model_bench_takes_training_flags_on_top_of_the_preset(capsys):
+    """``--train-flags`` changes the benched model as the trainer's flags would (here the dropout and the
+    attention kernel: the before / after of a model option in one call); a bad flag is one error line."""
+    inputs = bench.step_inputs(bench.ModelBench(preset="tiny", model="sva", batch_size=2, inference_steps=1,
+                                                train_flags="--sva.transformer.dropout 0.25 --bf16"))
+    assert inputs.cfg.sva.transformer.dropout == 0.25 and inputs.cfg.bf16 and inputs.cfg.preset == "tiny"
+    assert inputs.cfg.finetune.batch_size == 2  # the bench's own batch still applies
+    bad = bench.ModelBench(preset="tiny", model="sva", train_flags="--no-such-flag 1")
+    line = refused_in_one_line(bench.step_inputs, bad, capsys)
+    assert "--no-such-flag" in line

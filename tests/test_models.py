@@ -501,3 +501,32 @@ def test_proprio_reaches_the_actions_and_is_required(family):
     loss_args = (jax.random.PRNGKey(2), sva_lib.MODE_POLICY) if family == "sva" else (jax.random.PRNGKey(2),)
     with pytest.raises(ValueError, match="proprio"):
         model.loss(params, {k: v for k, v in b.items() if k != "proprio"}, *loss_args)
+
+
+def test_cudnn_attention_is_xlas_function_where_there_is_no_cuda_gpu():
+    """``attention="cudnn"`` lowers cuDNN's kernel for a CUDA GPU only; elsewhere (this CPU: a GPU-trained
+    policy evaluated on a laptop, parameters initialized on the host) the program is XLA's attention, so the
+    output and the gradients are XLA's bit for bit."""
+    from sva_jax.models.transformer import EncoderDecoder, TransformerConfig
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 12, 32))
+    outs = {}
+    for impl in ("xla", "cudnn"):
+        net = EncoderDecoder(TransformerConfig.tiny(attention=impl), jnp.bfloat16)
+        params = net.init(jax.random.PRNGKey(1), x, False)
+        loss = jax.jit(lambda p: jnp.square(net.apply(p, x, False)).sum())
+        outs[impl] = (params, loss(params), jax.jit(jax.grad(lambda p: jnp.square(net.apply(p, x, False)).sum()))(params))
+    for a, b in zip(jax.tree.leaves(outs["xla"]), jax.tree.leaves(outs["cudnn"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_cudnn_attention_is_refused_where_cudnn_cannot_take_it():
+    from sva_jax import config as config_lib
+    from sva_jax.models.transformer import TransformerConfig
+
+    with pytest.raises(ValueError, match="head size .* multiple of 8 up to 128, got 12"):
+        TransformerConfig(width=48, num_heads=4, attention="cudnn")
+    with pytest.raises(ValueError, match="needs --bf16"):
+        demo = config_lib.preset("demo")
+        dataclasses.replace(demo, sva=dataclasses.replace(
+            demo.sva, transformer=dataclasses.replace(demo.sva.transformer, attention="cudnn")))
