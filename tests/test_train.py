@@ -234,6 +234,10 @@ def test_the_finetune_step_is_compiled_during_pretraining_and_loaded_from_the_ca
     steps = sorted(p.name for p in cache.iterdir() if p.name.startswith("jit_step-"))
     assert len(steps) == 2, steps  # pretrain, finetune: finetune's compile found the precompiled one
     assert "Persistent compilation cache hit for 'jit_step'" in proc.stderr
+    # said as each stage's step is ready, so a run cut short before its done.json still tells
+    ready = [line for line in proc.stderr.splitlines() if ": step ready in " in line]
+    assert [line.split(":")[0] for line in ready] == ["pretrain", "finetune"], ready
+    assert "compiled ahead in" in ready[1] and "while pretrain ran" in ready[1] and "ahead" not in ready[0]
 
 
 def test_run_folder_rules(full_run):

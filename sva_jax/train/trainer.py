@@ -518,6 +518,11 @@ def _compile(run: _StageRun) -> None:
                                                                          run.first_batch).compile()
     run.compile_s = time.perf_counter() - t0
     run.flops = step_flops(run.train_step, run.state, run.frozen, run.first_batch)
+    ahead_s = "" if run.precompiled is None else (  # said now: a run cut short has no done.json to say it
+        f" (compiled ahead in {run.precompiled.get('seconds', float('nan')):.1f} s while {run.precompiled['while']} "
+        f"ran; waited {run.precompiled['waited_s']:.1f} s for it" +
+        (f"; {run.precompiled['error']}" if "error" in run.precompiled else "") + ")")
+    print(f"{run.stage}: step ready in {run.compile_s:.1f} s{ahead_s}", file=sys.stderr, flush=True)
 
 
 def precompiles_next(cfg: TrainConfig, mesh: Any) -> bool:
