@@ -90,6 +90,12 @@ def main(argv: Sequence[str] | None = None) -> list:
 
     from sva_jax import bench
 
+    def record(row: dict) -> None:  # printed, and appended to --out as each row is done
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+        if a.out:
+            io.write_json(a.out, rows, indent=2)
+
     for model in a.models:
         for variant in (*a.variants, *extra):
             inputs = bench.step_inputs(bench.ModelBench(preset=a.preset, model=model, batch_size=a.batch_size,
@@ -108,12 +114,8 @@ def main(argv: Sequence[str] | None = None) -> list:
             except Exception as e:  # an option this XLA build does not know: say so, go on with the next
                 if variant not in extra:
                     raise
-                row = {"preset": a.preset, "model": model, "variant": variant, "compiler_options": options,
-                       "error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"}
-                print(json.dumps(row), flush=True)
-                rows.append(row)
-                if a.out:
-                    io.write_json(a.out, rows, indent=2)
+                record({"preset": a.preset, "model": model, "variant": variant, "compiler_options": options,
+                        "error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"})
                 continue
             compile_s = time.perf_counter() - t - lower_s
             state, metrics = compiled(inputs.state, inputs.frozen, inputs.batch)
@@ -131,10 +133,7 @@ def main(argv: Sequence[str] | None = None) -> list:
                    "loss": loss, "grad_norm": grad_norm, "timed_steps": a.timed_steps, "step_ms": step_ms,
                    "train_flags": a.train_flags,
                    "xla_flags": os.environ.get("XLA_FLAGS", "")}
-            print(json.dumps(row), flush=True)
-            rows.append(row)
-            if a.out:
-                io.write_json(a.out, rows, indent=2)
+            record(row)
     return rows
 
 

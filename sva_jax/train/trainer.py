@@ -518,11 +518,12 @@ def _compile(run: _StageRun) -> None:
                                                                          run.first_batch).compile()
     run.compile_s = time.perf_counter() - t0
     run.flops = step_flops(run.train_step, run.state, run.frozen, run.first_batch)
-    ahead_s = "" if run.precompiled is None else (  # said now: a run cut short has no done.json to say it
-        f" (compiled ahead in {run.precompiled.get('seconds', float('nan')):.1f} s while {run.precompiled['while']} "
-        f"ran; waited {run.precompiled['waited_s']:.1f} s for it" +
-        (f"; {run.precompiled['error']}" if "error" in run.precompiled else "") + ")")
-    print(f"{run.stage}: step ready in {run.compile_s:.1f} s{ahead_s}", file=sys.stderr, flush=True)
+    said = f"{run.stage}: step ready in {run.compile_s:.1f} s"  # now: a run cut short has no done.json to say it
+    if (pre := run.precompiled) is not None:
+        error = f"; {pre['error']}" if "error" in pre else ""
+        said += (f" (compiled ahead in {pre['seconds']:.1f} s while {pre['while']} ran; "
+                 f"waited {pre['waited_s']:.1f} s for it{error})")
+    print(said, file=sys.stderr, flush=True)
 
 
 def precompiles_next(cfg: TrainConfig, mesh: Any) -> bool:
