@@ -4,7 +4,7 @@
         --command "DEMOS=30 bash experiments/gpu_session.sh" --out experiments/results/NAME.json
 
 SESSION_DIR is the unpacked ``session.tgz``: ``results/`` (every evaluation's metrics.json as
-``MODEL-TRACES.json`` and the data's ``generate_report.json``), ``MODEL/STAGE/done.json`` (each stage's
+``MODEL-TRACES.json``, the data's ``generate_report.json`` and the render check's ``render_host_cpu.json``), ``MODEL/STAGE/done.json`` (each stage's
 final metrics, compile time and throughput), ``MODEL/config.json`` and ``gpu_session.log`` (the session's
 timestamped lines). Nothing is computed here that the tools did not measure: the document copies their
 numbers and adds a per-model summary of the headline ones (success with its interval, trace error, action
@@ -106,9 +106,11 @@ def report(session: str) -> dict:
     if not os.path.isdir(os.path.join(session, "results")):
         raise SessionError(f"{session}: no results/ folder (is it an unpacked session.tgz?)")
     doc: dict = {"models": {}}
-    gen = os.path.join(session, "results", "generate_report.json")
-    if os.path.isfile(gen):
-        doc["generate"] = _load(gen)
+    # the data's report, and the host render check that chose where frames are rendered (devices, frames/s)
+    for key, name in (("generate", "generate_report.json"), ("render_check", "render_host_cpu.json")):
+        path = os.path.join(session, "results", name)
+        if os.path.isfile(path):
+            doc[key] = _load(path)
     log = os.path.join(session, SESSION_LOG)
     if os.path.isfile(log):
         with open(log) as f:

@@ -404,6 +404,7 @@ def test_gpu_session_script_trains_evaluates_and_resumes_on_the_tiny_preset(data
     assert len(kept["windows"]) == 8 and kept["digest"] == metrics["metrics"]["open_loop"]["window_selection"]["digest"]
     assert doc["models"]["sva"]["eval"]["held_out"]["config"]["render_device"] == "cpu"
     assert set(doc["generate"]["tasks"]) == {t.name for t in TASKS}  # the data's report came back with the results
+    assert doc["render_check"][0]["device"] == "cpu" and doc["render_check"][0]["frames_per_s"] > 0  # and the render check
 
 
 def test_vae_traces_session_script_scores_three_vae_stages_and_resumes(data_dir, tmp_path):
