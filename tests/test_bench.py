@@ -140,3 +140,18 @@ def test_model_bench_takes_training_flags_on_top_of_the_preset(capsys):
     bad = bench.ModelBench(preset="tiny", model="sva", train_flags="--no-such-flag 1")
     line = refused_in_one_line(bench.step_inputs, bad, capsys)
     assert "--no-such-flag" in line
+
+
+def test_step_bytes_experiment_counts_what_a_variant_moves(tmp_path, monkeypatch):
+    """experiments.step_bytes at the tiny preset: XLA's FLOPs and bytes of the compiled step, one row per
+    variant; a variant without dropout's random masks moves fewer bytes than the step with them."""
+    from experiments import step_bytes
+
+    monkeypatch.setenv("SVA_JAX_CACHE", "0")
+    out = tmp_path / "bytes.json"
+    for flags in ("--sva.transformer.dropout 0.1", "--sva.transformer.dropout 0"):
+        step_bytes.main(["--preset", "tiny", "--batch-size", "2", f"--train-flags={flags}", "--out", str(out)])
+    rows = json.loads(out.read_text())
+    assert [r["train_flags"] for r in rows] == ["--sva.transformer.dropout 0.1", "--sva.transformer.dropout 0"]
+    assert all(r["flops"] > 0 and r["bytes_accessed"] > 0 and r["batch_size"] == 2 for r in rows)
+    assert rows[1]["bytes_accessed"] < rows[0]["bytes_accessed"]
