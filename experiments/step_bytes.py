@@ -14,12 +14,11 @@ Appends one row per model to the list at --out.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from collections.abc import Sequence
 from typing import Literal
 
-from sva_jax import cli, io
+from sva_jax import cli
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,9 +32,7 @@ class Args:
 
 def main(argv: Sequence[str] | None = None) -> list:
     a = cli.parse(Args, argv, prog="python -m experiments.step_bytes")
-    rows = cli.resume_json(a.out, {}, "a JSON list of step-bytes rows") or []  # a rerun appends
-    if not isinstance(rows, list):
-        cli.fail(f"{a.out}: not a JSON list of step-bytes rows (a {type(rows).__name__})")
+    rows, record = cli.result_rows(a.out, "step-bytes")  # a rerun appends
     os.environ["SVA_JAX_CACHE"] = "0"
     from sva_jax import runtime
 
@@ -55,10 +52,7 @@ def main(argv: Sequence[str] | None = None) -> list:
                "jax": jax.__version__, "batch_size": inputs.cfg.finetune.batch_size, "bf16": inputs.cfg.bf16,
                "flops": cost.get("flops"), "bytes_accessed": cost.get("bytes accessed"),
                "flops_per_byte": cost["flops"] / cost["bytes accessed"] if cost.get("bytes accessed") else None}
-        print(json.dumps(row), flush=True)
-        rows.append(row)
-        if a.out:
-            io.write_json(a.out, rows, indent=2)
+        record(row)
     return rows
 
 

@@ -4,9 +4,9 @@ networks' compiler options.
     python -m experiments.step_compile --preset tiny --models sva dp_tr --out experiments/results/step_compile_cpu2.json
 
 ``model_options`` is the step as ``trainer`` compiles it (``runtime.jit_model``: on the CPU, XLA's fusion
-emitters on for this program although the process turns them off for MJX); ``process_flags`` is the same
-step under the process's flags alone (plain ``jax.jit``), as it was compiled before. On a GPU the two are the
-same program (no options there). Each variant is lowered and compiled with JAX's persistent cache off, then
+emitters on for this program although the process turns them off for MJX; on a GPU, Triton's GEMM fusions
+off); ``process_flags`` is the same step under the process's flags alone (plain ``jax.jit``), as it was
+compiled before. Each variant is lowered and compiled with JAX's persistent cache off, then
 run once on the same random batch, whose loss and gradient norm must agree. Appends one row per
 (model, variant) to the list at --out.
 
@@ -24,13 +24,12 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import os
 import time
 from collections.abc import Sequence
 from typing import Literal
 
-from sva_jax import cli, io
+from sva_jax import cli
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,9 +70,7 @@ def parse_options(text: str) -> dict:
 
 def main(argv: Sequence[str] | None = None) -> list:
     a = cli.parse(Args, argv, prog="python -m experiments.step_compile")
-    rows = cli.resume_json(a.out, {}, "a JSON list of step-compile rows") or []  # a rerun appends
-    if not isinstance(rows, list):
-        cli.fail(f"{a.out}: not a JSON list of step-compile rows (a {type(rows).__name__})")
+    rows, record = cli.result_rows(a.out, "step-compile")  # a rerun appends; each row written when done
     if a.timed_steps < 0:
         cli.fail("--timed-steps: must be >= 0")
     extra = {}
@@ -89,12 +86,6 @@ def main(argv: Sequence[str] | None = None) -> list:
     import jax
 
     from sva_jax import bench
-
-    def record(row: dict) -> None:  # printed, and appended to --out as each row is done
-        print(json.dumps(row), flush=True)
-        rows.append(row)
-        if a.out:
-            io.write_json(a.out, rows, indent=2)
 
     for model in a.models:
         for variant in (*a.variants, *extra):

@@ -89,3 +89,24 @@ def resume_json(path: str | None, setup: dict, what: str) -> dict | None:
         if doc.get(field) != value:
             fail(f"{path}: {field}: {doc.get(field)} there, --{field.replace('_', '-')} {value} here")
     return doc
+
+
+def result_rows(path: str | None, what: str):
+    """``(rows, record)`` for a JSON list of result rows at ``path`` that a rerun appends to (refused in one
+    ``error:`` line where the file holds anything but a list): ``record(row)`` prints the row as one JSON line,
+    appends it and rewrites the file, so a command cut short keeps the rows it finished."""
+    import json
+
+    from sva_jax import io as io_lib
+
+    rows = resume_json(path, {}, f"a JSON list of {what} rows") or []
+    if not isinstance(rows, list):
+        fail(f"{path}: not a JSON list of {what} rows (a {type(rows).__name__})")
+
+    def record(row: dict) -> None:
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+        if path:
+            io_lib.write_json(path, rows, indent=2)
+
+    return rows, record

@@ -153,7 +153,7 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.sample_every must be >= 0, got {self.sample_every}")
         if self.sva.transformer.attention == "cudnn" and not self.bf16:
             raise ValueError("TrainConfig.sva.transformer.attention='cudnn' needs --bf16: cuDNN's fused attention "
-                             "takes no float32")
+                             "takes no float32 (add --sva.transformer.attention xla to train in float32)")
 
     # -- derived, one place each
     @property
@@ -249,6 +249,9 @@ def _gpu() -> TrainConfig:
     return TrainConfig(
         preset="gpu", bf16=True, log_every=50, checkpoint_every=1000, sample_every=0,
         data=DataConfig(num_workers=12, prefetch=8),
+        # cuDNN's fused attention: the SVA finetune step 45.7-46.3 ms against XLA's 50.7 on an H200
+        # (BUILD_NOTES.md, "Compile and step levers")
+        sva=SVAConfig(transformer=TransformerConfig(attention="cudnn")),
         vae_stage=StageConfig(steps=800, batch_size=64, lr=2e-4, warmup_steps=100),
         pretrain=StageConfig(steps=400, batch_size=64, lr=2e-4, warmup_steps=50),
         # 5,000 steps of the 57.6 ms SVA step take the time 4,000 took at 76.8 ms, before the video head ran

@@ -22,6 +22,7 @@ from __future__ import annotations
 import os
 
 FUSION_EMITTERS = "xla_cpu_use_fusion_emitters"
+TRITON_GEMM = "xla_gpu_enable_triton_gemm"
 CPU_FLAG = f"--{FUSION_EMITTERS}=false"
 
 
@@ -58,19 +59,27 @@ def cache_dir() -> str | None:
 
 
 def model_compiler_options() -> dict | None:
-    """XLA options for the networks' programs (train steps, encoders, samplers): on the CPU, the fusion
-    emitters back on for them alone.
+    """XLA options for the networks' programs (train steps, encoders, samplers), none of which holds MJX:
 
-    :func:`configure` turns the emitters off for the whole process for MJX's sake, but without them XLA:CPU
-    compiles a reduction over an array with a unit axis very slowly: a sum over a (2, 1, 32, 64) array
-    11.4 s against 0.1 s, and the tiny SVA finetune step about three times longer (BUILD_NOTES.md,
-    "Install quirks"). None where the process has them on (``XLA_FLAGS`` does not turn them off) or the
-    programs are not the CPU's: XLA builds that do not know the option refuse it.
+    - on the CPU, the fusion emitters back on for them alone. :func:`configure` turns the emitters off for
+      the whole process for MJX's sake, but without them XLA:CPU compiles a reduction over an array with a
+      unit axis very slowly: a sum over a (2, 1, 32, 64) array 11.4 s against 0.1 s, and the tiny SVA
+      finetune step about three times longer (BUILD_NOTES.md, "Install quirks"). None where the process has
+      them on (``XLA_FLAGS`` does not turn them off): XLA builds that do not know the option refuse it.
+    - on a GPU, XLA's Triton GEMM fusions off (matmuls through cuBLAS): the gpu SVA finetune step compiled
+      in 55.5 s from an empty cache instead of 74.5 s, most of the difference the autotuning of Triton's
+      tilings, and ran at the same speed (50.6 against 50.9 ms, same loss; H200, BUILD_NOTES.md, "Compile
+      and step levers"). Left alone where ``XLA_FLAGS`` sets the option either way.
     """
     import jax
 
-    off = f"{FUSION_EMITTERS}=false" in os.environ.get("XLA_FLAGS", "")
-    return {FUSION_EMITTERS: True} if off and jax.default_backend() == "cpu" else None
+    flags = os.environ.get("XLA_FLAGS", "")
+    backend = jax.default_backend()
+    if backend == "cpu":
+        return {FUSION_EMITTERS: True} if f"{FUSION_EMITTERS}=false" in flags else None
+    if backend == "gpu" and TRITON_GEMM not in flags:
+        return {TRITON_GEMM: False}
+    return None
 
 
 def jit_model(fn, compiler_options: dict | None = None, **kwargs):

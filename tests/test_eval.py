@@ -8,6 +8,7 @@ import dataclasses
 import json
 import sys
 import os
+import time
 
 import cv2
 import imageio.v2 as imageio
@@ -364,9 +365,9 @@ def test_held_out_run_writes_every_output(bundle_run):
     assert "**overall**" in report and FVD_SURROGATE_NAME in report
     timing = doc["timing"]  # compile timed apart from the rollouts; every executed step counted
     assert timing["compile_s"] > 0 and timing["run_s"] > 0 and timing["worlds"] == len(TASKS)
-    programs = timing["compile_programs_s"]  # each program's compile apart; they add up to the total
+    programs = timing["compile_programs_s"]  # each program's compile apart, side by side: the total is their wall
     assert set(programs) == {"render", "start", "plan", "execute"} and min(programs.values()) >= 0
-    assert sum(programs.values()) == pytest.approx(timing["compile_s"])
+    assert max(programs.values()) <= timing["compile_s"] <= sum(programs.values()) + 1.0
     assert timing["compile_max_program_s"] == pytest.approx(max(programs.values()))  # one scene here
     assert timing["control_steps"] == len(TASKS) * LIMIT
     assert timing["episodes_per_s"] == pytest.approx(len(TASKS) / timing["run_s"])
@@ -466,3 +467,15 @@ def test_a_held_out_trace_ends_at_the_demos_first_success(tmp_path):
         (ep,) = episodes_lib.held_out_episodes(str(tmp_path), [task], HW, per_task=1, repeats=1, split=split)
         assert ep.trace_id.endswith(name) and len(ep.trace) == length
         np.testing.assert_allclose(ep.trace, track[name][:length], atol=1e-5)
+
+
+def test_compile_jobs_run_side_by_side():
+    """A scene's programs compile at once: the wall time is about the longest job's, not the sum."""
+    from sva_jax.eval.harness import _compile_side_by_side
+
+    def job(value):
+        return lambda: (time.sleep(0.4), value)[1]
+
+    results, seconds, wall = _compile_side_by_side({"a": job(1), "b": job(2), "c": job(3)})
+    assert results == {"a": 1, "b": 2, "c": 3} and min(seconds.values()) >= 0.4
+    assert wall < 1.0 < sum(seconds.values())

@@ -271,9 +271,14 @@ def test_refused_input_leaves_no_run_folder(data_dir, tmp_path, capsys):
     assert not run_dir.exists()
 
 
-def test_cli_parses_presets_and_aliases():
+def test_cli_parses_presets_and_aliases(capsys):
     cfg = parse(["--trace-span", "fixed", "--model", "uva", "--preset", "gpu", "--optim.grad-clip", "0.5"])
     assert cfg.preset == "gpu" and cfg.bf16 and cfg.data.image_size == 128
+    assert cfg.sva.transformer.attention == "cudnn" and cfg.model_config().transformer.attention == "cudnn"
+    with pytest.raises(SystemExit):  # float32 and cuDNN's attention: one error line naming the fix
+        parse(["--preset", "gpu", "--no-bf16"])
+    assert "--sva.transformer.attention xla" in capsys.readouterr().err
+    assert parse(["--preset", "gpu", "--no-bf16", "--sva.transformer.attention", "xla"]).bf16 is False
     assert cfg.data.trace_span == "fixed" and cfg.optim.grad_clip == 0.5
     assert cfg.resolved_run_dir() == "runs/gpu-uva-fixed"
     mcfg = cfg.model_config()
@@ -649,7 +654,7 @@ DATA_PARALLEL_SCRIPT = textwrap.dedent(
 )
 
 
-def test_model_programs_compile_with_the_cpu_fusion_emitters(monkeypatch):
+def test_model_programs_compiler_options(monkeypatch):
     """The process keeps XLA:CPU's fusion emitters off for MJX (conftest, runtime.configure); a network's
     program turns them back on, without which a sum over an array with a unit axis took 11 s to compile."""
     import time
@@ -658,6 +663,11 @@ def test_model_programs_compile_with_the_cpu_fusion_emitters(monkeypatch):
     assert runtime.model_compiler_options() == {"xla_cpu_use_fusion_emitters": True}
     with monkeypatch.context() as m:  # emitters on for the process: nothing to turn back on
         m.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/d")
+        assert runtime.model_compiler_options() is None
+    with monkeypatch.context() as m:  # a GPU's: Triton's GEMMs off, unless XLA_FLAGS says either way
+        m.setattr(jax, "default_backend", lambda: "gpu")
+        assert runtime.model_compiler_options() == {"xla_gpu_enable_triton_gemm": False}
+        m.setenv("XLA_FLAGS", "--xla_gpu_enable_triton_gemm=true")
         assert runtime.model_compiler_options() is None
     x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 1, 32, 64)), jnp.float32)
     t = time.perf_counter()

@@ -24,6 +24,7 @@ worlds sampled for videos are also rendered at every step they are active.
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import math
@@ -246,11 +247,20 @@ def _render_replan(frames: FrameRenderer, out: dict, video_worlds: np.ndarray) -
     return ring_rgb.reshape((n, blocks) + rgb.shape[1:]), video
 
 
-def _compile(fn, *args):
-    """Ahead-of-time compile of a jitted ``fn`` for ``args``: (executable, seconds)."""
-    t = time.perf_counter()
-    executable = fn.lower(*args).compile()
-    return executable, time.perf_counter() - t
+def _compile_side_by_side(jobs: dict[str, Callable[[], Any]]) -> tuple[dict, dict, float]:
+    """Run every compile job at once, one thread each (XLA compiles outside the GIL, so a scene's programs
+    take about the longest one's time rather than the sum): (each job's result, each one's seconds, the
+    wall seconds of the whole)."""
+    def timed(job):
+        t = time.perf_counter()
+        result = job()
+        return result, time.perf_counter() - t
+
+    t0 = time.perf_counter()
+    with concurrent.futures.ThreadPoolExecutor(len(jobs), thread_name_prefix="eval-compile") as pool:
+        done = {name: f.result() for name, f in [(n, pool.submit(timed, j)) for n, j in jobs.items()]}
+    return ({n: r for n, (r, _) in done.items()}, {n: s for n, (_, s) in done.items()},
+            time.perf_counter() - t0)
 
 
 def _video_worlds(episodes: Sequence[Episode], members: Sequence[int], per_task: int) -> np.ndarray:
@@ -292,7 +302,8 @@ class _SceneRollout:
     paths: list[np.ndarray]  # (steps + 1, 2) executed EE pixels, start included
     joints: list[tuple[float, ...]]  # final values of the goal's joint atoms (predicates.joint_values)
     frames: dict[int, np.ndarray]  # episode index -> (steps + 1, H, W, 3) uint8
-    compile_s: dict[str, float]  # per program: render, start, replan (seconds, cache hits included)
+    compile_s: dict[str, float]  # per program: render, start, plan, execute (seconds, cache hits included)
+    compile_wall_s: float  # the wall seconds of compiling them side by side (_compile_side_by_side)
     replans: int
 
 
@@ -352,16 +363,24 @@ def _rollout_scene(policy: EvalPolicy, scene: _SceneInputs, cfg: EvalConfig) -> 
     key = jax.random.fold_in(jax.random.PRNGKey(cfg.seed), scene.index)
     qpos = jnp.asarray(scene.qpos)
     frames = env.frame_renderer()
-    render_compile_s = frames.compile()  # once per process (and loaded from the persistent cache after that)
-    start, start_compile_s = _compile(_start_fn(env), qpos, scene.task_batch)
+    # Lowered from the inputs' shapes alone, each from the one before's output shapes, then compiled side by
+    # side (a minute and more on a GPU: the execute program's MJX physics, the plan program's networks).
+    plan, execute, ring = _make_replan(env, policy, cfg.execute_steps, scene.video_worlds)
+    start = _start_fn(env).trace(qpos, scene.task_batch)
+    h, w = policy.image_hw
+    history = jax.ShapeDtypeStruct((n, len(ring.positions), h, w, 3), jnp.uint8)
+    loop = (start.out_info, policy.init(env, scene.task_ids), jnp.int32(0))
+    plan = plan.trace(loop, history, scene.trace_img, scene.lang, key)
+    carry, actions = plan.out_info
+    execute = execute.trace((loop[0], carry, loop[2]), actions)
+    programs, compile_s, compile_wall_s = _compile_side_by_side(
+        {"render": frames.compile, "start": start.lower().compile, "plan": plan.lower().compile,
+         "execute": execute.lower().compile})
+    start, plan, execute = programs["start"], programs["plan"], programs["execute"]
     state = start(qpos, scene.task_batch)
     frame0 = frames.render(Poses.from_data(state.data))
-    plan, execute, ring = _make_replan(env, policy, cfg.execute_steps, scene.video_worlds)
     ring_frames = ring.start(frame0)
     loop = (state, policy.init(env, scene.task_ids), jnp.int32(0))
-    plan, plan_compile_s = _compile(plan, loop, ring.history(ring_frames), scene.trace_img, scene.lang, key)
-    carry, actions = plan.out_info
-    execute, execute_compile_s = _compile(execute, (state, carry, loop[2]), actions)
     paths = [[p] for p in np.asarray(state.obs["ee_pixel"])]
     video = {int(v): [np.asarray(frame0[v])] for v in scene.video_worlds}
     limits = np.asarray(scene.task_batch.max_steps)
@@ -386,8 +405,7 @@ def _rollout_scene(policy: EvalPolicy, scene: _SceneInputs, cfg: EvalConfig) -> 
         limits=limits, paths=[np.asarray(p, np.float32) for p in paths],
         joints=predicates.joint_values(scene.task_batch.goal, jax.device_get(loop[0].data.qpos)),
         frames={scene.members[v]: np.stack(f) for v, f in video.items()},
-        compile_s={"render": render_compile_s, "start": start_compile_s, "plan": plan_compile_s,
-                   "execute": execute_compile_s}, replans=replans)
+        compile_s=compile_s, compile_wall_s=compile_wall_s, replans=replans)
 
 
 def _append_steps(out: dict, paths: list[list], video: dict[int, list], video_frames: list[np.ndarray],
@@ -426,13 +444,15 @@ def _episode_results(episodes: Sequence[Episode], rollouts: Sequence[_SceneRollo
 def _timing(rollouts: Sequence[_SceneRollout], results: Sequence[EpisodeResult], wall_s: float) -> dict:
     """Compilation apart from the rollout wall time a user sees once the programs exist (host work included).
 
-    ``compile_s`` is the total; ``compile_programs_s`` each program's (render, start, plan, execute) summed over
-    scenes, and ``compile_max_program_s`` the longest single program's compile (the budget is per program)."""
+    ``compile_s`` is the wall time of compiling, summed over scenes (a scene's programs compile side by side:
+    :func:`_compile_side_by_side`); ``compile_programs_s`` each program's (render, start, plan, execute)
+    own seconds summed over scenes, which add up to more than ``compile_s``; and ``compile_max_program_s``
+    the longest single program's compile (the budget is per program)."""
     per_program: dict[str, float] = {}
     for r in rollouts:
         for name, s in r.compile_s.items():
             per_program[name] = per_program.get(name, 0.0) + float(s)
-    compile_s = float(sum(per_program.values()))
+    compile_s = float(sum(r.compile_wall_s for r in rollouts))
     run_s = wall_s - compile_s
     return {"compile_s": compile_s, "compile_programs_s": per_program,
             "compile_max_program_s": float(max(s for r in rollouts for s in r.compile_s.values())),

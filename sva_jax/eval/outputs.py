@@ -163,9 +163,10 @@ def format_table(metrics: dict) -> str:
 
 
 def _programs(timing: dict) -> str:
-    """" (render 1.3 s, start 4.0 s, plan 8.1 s, execute 47.0 s)" where the timing has each program's compile."""
+    """" (side by side: render 1.3 s, start 4.0 s, plan 8.1 s, execute 47.0 s)" where the timing has each
+    program's compile (the programs compile at once, so their seconds add up to more than the total)."""
     programs = timing.get("compile_programs_s")
-    return "" if not programs else " (" + ", ".join(f"{k} {v:.1f} s" for k, v in programs.items()) + ")"
+    return "" if not programs else " (side by side: " + ", ".join(f"{k} {v:.1f} s" for k, v in programs.items()) + ")"
 
 
 def format_timing(timing: dict) -> str:
