@@ -371,6 +371,7 @@ def test_held_out_run_writes_every_output(bundle_run):
     assert timing["compile_max_program_s"] == pytest.approx(max(programs.values()))  # one scene here
     assert timing["control_steps"] == len(TASKS) * LIMIT
     assert timing["episodes_per_s"] == pytest.approx(len(TASKS) / timing["run_s"])
+    assert 0 <= timing["open_loop_waited_s"] <= timing["open_loop_s"]  # the open loop ran beside the rollouts
     assert "after" in report and "episodes/s" in report
     assert len(doc["videos"]) == len(TASKS)
     frames = imageio.mimread(os.path.join(out, "videos", doc["videos"][0]))
@@ -479,3 +480,18 @@ def test_compile_jobs_run_side_by_side():
     results, seconds, wall = _compile_side_by_side({"a": job(1), "b": job(2), "c": job(3)})
     assert results == {"a": 1, "b": 2, "c": 3} and min(seconds.values()) >= 0.4
     assert wall < 1.0 < sum(seconds.values())
+
+
+def test_work_beside_returns_its_result_or_raises_its_error():
+    """cli._beside: the open-loop metrics run in a thread beside the rollouts; their result, or their error
+    where they fail, arrives where they are collected."""
+    from sva_jax.eval.cli import _beside
+
+    join = _beside(lambda a, b: (time.sleep(0.2), a + b)[1], 2, 3)
+    assert join()[0] == 5 and join()[1] >= 0.2
+
+    def fails():
+        raise ValueError("bad window")
+
+    with pytest.raises(ValueError, match="bad window"):
+        _beside(fails)()

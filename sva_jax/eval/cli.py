@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import threading
 import time
 from typing import Sequence
 
@@ -147,15 +148,22 @@ def run(cfg: EvalConfig, policy=None) -> tuple[EvalResults, str]:
     episodes = build_episodes(cfg, suite, eval_policy.image_hw, data_dir, cfg.shadows)
     cfg = dataclasses.replace(cfg, suite=suite)
 
-    results = evaluate(eval_policy, episodes, cfg)
-    extra_files = {}
+    open_loop = None
     if cfg.open_loop and cfg.traces == "held_out" and bundle is not None:
-        from sva_jax.eval.openloop import WINDOWS_FILE, open_loop_metrics
+        from sva_jax.eval.openloop import open_loop_metrics
 
         tasks = episodes_lib.select_tasks(get_suite(suite), cfg.tasks)
-        open_loop = open_loop_metrics(
-            bundle, episodes_lib.held_out_datasets(data_dir, tasks), cfg.windows, cfg.window_batch, cfg.seed,
-            cfg.i3d_weights, cfg.window_traces, cfg.fvd_resamples)
+        # Beside the rollouts: its own programs and data (held-out windows), none of theirs.
+        open_loop = _beside(open_loop_metrics, bundle, episodes_lib.held_out_datasets(data_dir, tasks), cfg.windows,
+                            cfg.window_batch, cfg.seed, cfg.i3d_weights, cfg.window_traces, cfg.fvd_resamples)
+    results = evaluate(eval_policy, episodes, cfg)
+    extra_files = {}
+    if open_loop is not None:
+        from sva_jax.eval.openloop import WINDOWS_FILE
+
+        t = time.perf_counter()
+        open_loop, seconds = open_loop()
+        results.timing.update(open_loop_s=seconds, open_loop_waited_s=time.perf_counter() - t)
         results.metrics["open_loop"] = open_loop.summary
         extra_files[WINDOWS_FILE] = open_loop.windows_doc()
     header = {
@@ -175,6 +183,32 @@ def run(cfg: EvalConfig, policy=None) -> tuple[EvalResults, str]:
     config = dataclasses.asdict(cfg)
     out = outputs.write_outputs(results, out_dir, header, config, cfg.mcap_every, cfg.video_size, extra_files)
     return results, out
+
+
+def _beside(fn, *args):
+    """Start ``fn(*args)`` in a background thread (a daemon: an error of the main thread's ends the process
+    without waiting for it); the returned function waits for it and gives its result and the seconds it ran,
+    or raises its error."""
+    out: dict = {}
+
+    def work():
+        t = time.perf_counter()
+        try:
+            out["value"] = fn(*args)
+        except BaseException as err:  # noqa: BLE001 - raised again where the result is collected
+            out["error"] = err
+        out["seconds"] = time.perf_counter() - t
+
+    thread = threading.Thread(target=work, name=getattr(fn, "__name__", "beside"), daemon=True)
+    thread.start()
+
+    def join():
+        thread.join()
+        if "error" in out:
+            raise out["error"]
+        return out["value"], out["seconds"]
+
+    return join
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -173,7 +173,9 @@ def format_timing(timing: dict) -> str:
     """One line: rollout wall time after compilation, and throughput."""
     return (f"rollouts: {timing['worlds']} episodes, {timing['control_steps']} control steps in {timing['run_s']:.1f} s "
             f"after {timing['compile_s']:.1f} s of compilation{_programs(timing)} ({timing['episodes_per_s']:.2f} episodes/s, "
-            f"{timing['control_steps'] / max(timing['run_s'], 1e-9):.0f} control steps/s)")
+            f"{timing['control_steps'] / max(timing['run_s'], 1e-9):.0f} control steps/s)"
+            + (f"; open loop {timing['open_loop_s']:.1f} s beside them (waited {timing['open_loop_waited_s']:.1f} s "
+               f"after)" if "open_loop_s" in timing else ""))
 
 
 def _report_md(results, metrics: dict, header: dict, videos: list[str]) -> str:
