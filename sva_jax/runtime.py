@@ -67,9 +67,10 @@ def model_compiler_options() -> dict | None:
       finetune step about three times longer (BUILD_NOTES.md, "Install quirks"). None where the process has
       them on (``XLA_FLAGS`` does not turn them off): XLA builds that do not know the option refuse it.
     - on a GPU, XLA's Triton GEMM fusions off (matmuls through cuBLAS): the gpu SVA finetune step compiled
-      in 55.5 s from an empty cache instead of 74.5 s, most of the difference the autotuning of Triton's
-      tilings, and ran at the same speed (50.6 against 50.9 ms, same loss; H200, BUILD_NOTES.md, "Compile
-      and step levers"). Left alone where ``XLA_FLAGS`` sets the option either way.
+      in 55.5 s from an empty cache instead of 74.5 s (Triton's tilings are autotuned per matmul fusion;
+      cuBLAS picks its algorithm in one call) and ran at the same speed (50.6 against 50.9 ms, same loss;
+      H200, BUILD_NOTES.md, "Compile and step levers"). Left alone where ``XLA_FLAGS`` sets the option
+      either way.
     """
     import jax
 
