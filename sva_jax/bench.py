@@ -200,6 +200,9 @@ class ModelBench:
     batch_size: int | None = None  # train batch (default: the preset's finetune batch)
     train_steps: int = 20  # timed train steps (after 3 warm-up steps)
     latency_repeats: int = 20
+    # windows per call of the predictors timed after the step: 1 (a robot's), 90 (the held-out evaluation's
+    # scene batch), 32 (its open-loop batches)
+    predict_batch: int = 1
     inference_steps: int = 100  # DDPM steps of the action (and video) diffusion at inference
     latent_cache: bool = True  # SVA / UVA: history / future as cached VAE moments (False: encoded every step)
     # SVA / UVA: the video head on every window, as if any window could lack actions (the step's cost before
@@ -218,6 +221,8 @@ class ModelBench:
     def __post_init__(self):
         if self.profile_steps < 0 or self.top_ops < 1:
             raise ValueError("--profile-steps must be >= 0 and --top-ops >= 1")
+        if self.predict_batch < 1:
+            raise ValueError(f"--predict-batch must be >= 1, got {self.predict_batch}")
 
 
 # Kinds of device work, by the kernel's (or, on CPU, the HLO op's) name; the first pattern that matches wins.
@@ -349,6 +354,14 @@ def step_inputs(b: ModelBench) -> StepInputs:
                       trainer.make_train_step(program.loss, tx, lr, cfg.optim, key))
 
 
+def predictor_inputs(images: dict, text: Any, k: int) -> tuple:
+    """(history, trace, lang) of ``k`` windows for the predictors: the bench's random batch repeated or cut
+    to ``k`` rows, the instruction of each row looked up in the program's text table."""
+    rows = np.resize(np.arange(len(images["history"])), k)
+    return (jnp.asarray(images["history"][rows]), jnp.asarray(images["trace"][rows]),
+            text[images["language_id"][rows]])
+
+
 def bench_models(b: ModelBench) -> dict:
     from sva_jax.train import policy as policy_lib
     from sva_jax.train import trainer
@@ -386,15 +399,14 @@ def bench_models(b: ModelBench) -> dict:
         state = _profile_steps(b, compiled, state, frozen, batch, results)
         _write_json(b.out, results)
 
-    ema = state["ema"]
-    lang = program.text[images["language_id"][:1]]
-    args = (ema, frozen, jnp.asarray(images["history"][:1]), jnp.asarray(images["trace"][:1]), lang, key)
+    k = b.predict_batch
+    args = (state["ema"], frozen, *predictor_inputs(images, program.text, k), key)
     t = time.perf_counter()
     act_c = policy_lib.batch_predictor(program.setup, with_video=False).lower(*args).compile()
     act_compile = time.perf_counter() - t
-    results["predict_actions"] = {"batch": 1, "ddpm_steps": b.inference_steps, "compile_s": act_compile,
+    results["predict_actions"] = {"batch": k, "ddpm_steps": b.inference_steps, "compile_s": act_compile,
                                   "latency_s": _median_latency(act_c, args, b.latency_repeats)}
-    print(f"predict_actions batch 1, {b.inference_steps} DDPM steps: "
+    print(f"predict_actions batch {k}, {b.inference_steps} DDPM steps: "
           f"{results['predict_actions']['latency_s'] * 1e3:.2f} ms", flush=True)
     _write_json(b.out, results)
     if cfg.family.predict_video is not None:
@@ -402,10 +414,11 @@ def bench_models(b: ModelBench) -> dict:
         vid_c = policy_lib.batch_predictor(program.setup, with_video=True).lower(*args).compile()
         vid_compile = time.perf_counter() - t
         results["predict_video_and_actions"] = {
-            "batch": 1, "ddpm_steps": b.inference_steps, "maskgit_iters": cfg.model_config().num_video_iters,
+            "batch": k, "ddpm_steps": b.inference_steps, "maskgit_iters": cfg.model_config().num_video_iters,
             "compile_s": vid_compile, "latency_s": _median_latency(vid_c, args, max(3, b.latency_repeats // 4))}
-        print(f"predict_video_and_actions batch 1: {results['predict_video_and_actions']['latency_s']:.3f} s",
+        print(f"predict_video_and_actions batch {k}: {results['predict_video_and_actions']['latency_s']:.3f} s",
               flush=True)
+        _write_json(b.out, results)
     return results
 
 

@@ -39,6 +39,7 @@ def test_contact_counts_are_slots_and_touching_ones_per_world():
     (["sim", "--suite", "nope"], "--suite: unknown suite 'nope'"),
     (["nope"], "usage: python -m sva_jax.bench"),
     (["models", "--profile-steps", "-1"], "Error parsing ModelBench: --profile-steps must be >= 0"),
+    (["models", "--predict-batch", "0"], "Error parsing ModelBench: --predict-batch must be >= 1"),
 ])
 def test_bench_refuses_bad_flags_in_one_line_before_compiling(argv, names, tmp_path, capsys):
     line = refused_in_one_line(bench.main, argv + ["--out", str(tmp_path / "x.json")] if argv[0] == "sim" else argv,
@@ -140,6 +141,35 @@ def test_model_bench_takes_training_flags_on_top_of_the_preset(capsys):
     bad = bench.ModelBench(preset="tiny", model="sva", train_flags="--no-such-flag 1")
     line = refused_in_one_line(bench.step_inputs, bad, capsys)
     assert "--no-such-flag" in line
+
+
+def test_predictor_inputs_repeat_the_batch_to_the_predictors_batch():
+    """--predict-batch 90 (the held-out evaluation's scene batch) from a bench batch of 2: its rows in turn,
+    each with its own instruction vector."""
+    rng = np.random.default_rng(0)
+    images = {"history": rng.normal(size=(2, 3, 4, 4, 3)), "trace": rng.normal(size=(2, 4, 4, 3)),
+              "language_id": np.array([1, 0])}
+    text = np.arange(6.0).reshape(2, 3)
+    history, trace, lang = bench.predictor_inputs(images, text, 5)
+    assert history.shape == (5, 3, 4, 4, 3) and trace.shape == (5, 4, 4, 3) and lang.shape == (5, 3)
+    np.testing.assert_allclose(np.asarray(history)[[0, 2, 4]], np.repeat(images["history"][:1], 3, 0), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(trace)[3], images["trace"][1], rtol=1e-6)
+    assert np.asarray(lang)[:, 0].tolist() == [3.0, 0.0, 3.0, 0.0, 3.0]
+    assert bench.predictor_inputs(images, text, 1)[0].shape[0] == 1
+
+
+@pytest.mark.slow
+def test_model_bench_times_the_step_and_the_predictors_at_their_batch(tmp_path):
+    """The models bench end to end at the tiny preset: the step, then both predictors at --predict-batch,
+    each figure in the JSON it writes as it goes."""
+    out = tmp_path / "bench.json"
+    results = bench.bench_models(bench.ModelBench(preset="tiny", model="sva", batch_size=2, train_steps=1,
+                                                  latency_repeats=1, inference_steps=2, predict_batch=3,
+                                                  out=str(out)))
+    assert json.loads(out.read_text()) == json.loads(json.dumps(results))
+    assert results["train"]["batch_size"] == 2 and results["train"]["step_s"] > 0
+    for name in ("predict_actions", "predict_video_and_actions"):
+        assert results[name]["batch"] == 3 and results[name]["latency_s"] > 0, name
 
 
 def test_step_bytes_experiment_counts_what_a_variant_moves(tmp_path, monkeypatch):
