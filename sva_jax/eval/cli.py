@@ -148,21 +148,22 @@ def run(cfg: EvalConfig, policy=None) -> tuple[EvalResults, str]:
     episodes = build_episodes(cfg, suite, eval_policy.image_hw, data_dir, cfg.shadows)
     cfg = dataclasses.replace(cfg, suite=suite)
 
-    open_loop = None
+    pending_open_loop = None
     if cfg.open_loop and cfg.traces == "held_out" and bundle is not None:
         from sva_jax.eval.openloop import open_loop_metrics
 
         tasks = episodes_lib.select_tasks(get_suite(suite), cfg.tasks)
         # Beside the rollouts: its own programs and data (held-out windows), none of theirs.
-        open_loop = _beside(open_loop_metrics, bundle, episodes_lib.held_out_datasets(data_dir, tasks), cfg.windows,
-                            cfg.window_batch, cfg.seed, cfg.i3d_weights, cfg.window_traces, cfg.fvd_resamples)
+        pending_open_loop = _beside(
+            open_loop_metrics, bundle, episodes_lib.held_out_datasets(data_dir, tasks), cfg.windows,
+            cfg.window_batch, cfg.seed, cfg.i3d_weights, cfg.window_traces, cfg.fvd_resamples)
     results = evaluate(eval_policy, episodes, cfg)
     extra_files = {}
-    if open_loop is not None:
+    if pending_open_loop is not None:
         from sva_jax.eval.openloop import WINDOWS_FILE
 
         t = time.perf_counter()
-        open_loop, seconds = open_loop()
+        open_loop, seconds = pending_open_loop()
         results.timing.update(open_loop_s=seconds, open_loop_waited_s=time.perf_counter() - t)
         results.metrics["open_loop"] = open_loop.summary
         extra_files[WINDOWS_FILE] = open_loop.windows_doc()

@@ -369,7 +369,8 @@ def _rollout_scene(policy: EvalPolicy, scene: _SceneInputs, cfg: EvalConfig) -> 
     start = _start_fn(env).trace(qpos, scene.task_batch)
     h, w = policy.image_hw
     history = jax.ShapeDtypeStruct((n, len(ring.positions), h, w, 3), jnp.uint8)
-    loop = (start.out_info, policy.init(env, scene.task_ids), jnp.int32(0))
+    carry0 = policy.init(env, scene.task_ids)
+    loop = (start.out_info, carry0, jnp.int32(0))
     plan = plan.trace(loop, history, scene.trace_img, scene.lang, key)
     carry, actions = plan.out_info
     execute = execute.trace((loop[0], carry, loop[2]), actions)
@@ -380,7 +381,7 @@ def _rollout_scene(policy: EvalPolicy, scene: _SceneInputs, cfg: EvalConfig) -> 
     state = start(qpos, scene.task_batch)
     frame0 = frames.render(Poses.from_data(state.data))
     ring_frames = ring.start(frame0)
-    loop = (state, policy.init(env, scene.task_ids), jnp.int32(0))
+    loop = (state, carry0, jnp.int32(0))
     paths = [[p] for p in np.asarray(state.obs["ee_pixel"])]
     video = {int(v): [np.asarray(frame0[v])] for v in scene.video_worlds}
     limits = np.asarray(scene.task_batch.max_steps)
