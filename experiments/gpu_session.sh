@@ -7,7 +7,7 @@
 # Steps (each skipped when its output exists, so a chain of time-limited invocations converges):
 #   1. data:  python -m sva_jax.data.generate --suite tiny --demos 50 (128x128) into $DATA
 #   2. train: python -m sva_jax.train --preset gpu --model M for every M in $MODELS, concurrently on the one GPU
-#             (each process takes $MEM_FRACTION of its memory); every invocation stops itself after
+#             (each process takes $MEM_FRACTION of its memory, 0.9 / the number of models by default); every invocation stops itself after
 #             $TIME_LIMIT_S seconds with a checkpoint and the next one resumes it exactly (--resume)
 #   3. eval:  python -m sva_jax.eval --traces held_out (and --traces train: the policy's own training demos)
 #             for every trained model, concurrently
@@ -23,7 +23,10 @@ source "$(dirname "${BASH_SOURCE[0]}")/recipe_data.sh"  # PRESET DEMOS VALID IMA
 ROOT=${ROOT:-runs/$PRESET-session}
 MODELS=${MODELS:-"sva dp_tr"}
 TIME_LIMIT_S=${TIME_LIMIT_S:-0}
-MEM_FRACTION=${MEM_FRACTION:-0.45}
+# each training process's share of the GPU's memory: 0.9 split between the models that train at once (one:
+# 0.9; two: 0.45). SVA's VAE step, alone on an H100 at 0.45, died asking for one 18.4 GiB buffer (BUILD_NOTES.md)
+n_models=$(wc -w <<<"$MODELS")
+MEM_FRACTION=${MEM_FRACTION:-$(awk -v n="$n_models" 'BEGIN { printf "%.2f", 0.9 / (n > 0 ? n : 1) }')}
 TRAIN_FLAGS=${TRAIN_FLAGS:-}
 EVAL_FLAGS=${EVAL_FLAGS:-}  # extra sva_jax.eval flags (e.g. --seeds 1), for every evaluation
 EVAL_SETS=${EVAL_SETS:-"held_out train"}

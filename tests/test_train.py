@@ -274,11 +274,12 @@ def test_refused_input_leaves_no_run_folder(data_dir, tmp_path, capsys):
 def test_cli_parses_presets_and_aliases(capsys):
     cfg = parse(["--trace-span", "fixed", "--model", "uva", "--preset", "gpu", "--optim.grad-clip", "0.5"])
     assert cfg.preset == "gpu" and cfg.bf16 and cfg.data.image_size == 128
-    assert cfg.sva.transformer.attention == "cudnn" and cfg.model_config().transformer.attention == "cudnn"
+    assert cfg.sva.transformer.attention == "xla" and parse(["--preset", "gpu", "--no-bf16"]).bf16 is False
+    cudnn = parse(["--preset", "gpu", "--sva.transformer.attention", "cudnn"])
+    assert cudnn.model_config().transformer.attention == "cudnn"
     with pytest.raises(SystemExit):  # float32 and cuDNN's attention: one error line naming the fix
-        parse(["--preset", "gpu", "--no-bf16"])
+        parse(["--preset", "gpu", "--no-bf16", "--sva.transformer.attention", "cudnn"])
     assert "--sva.transformer.attention xla" in capsys.readouterr().err
-    assert parse(["--preset", "gpu", "--no-bf16", "--sva.transformer.attention", "xla"]).bf16 is False
     assert cfg.data.trace_span == "fixed" and cfg.optim.grad_clip == 0.5
     assert cfg.resolved_run_dir() == "runs/gpu-uva-fixed"
     mcfg = cfg.model_config()
