@@ -44,12 +44,11 @@ def main(argv: Sequence[str] | None = None) -> list:
     for model in a.models:
         inputs = bench.step_inputs(bench.ModelBench(preset=a.preset, model=model, batch_size=a.batch_size,
                                                     train_flags=a.train_flags, inference_steps=1))
-        compiled = runtime.jit_model(inputs.train_step, donate_argnums=(0,)).lower(
-            inputs.state, inputs.frozen, inputs.batch).compile()
+        compiled = inputs.jit().lower(inputs.state, inputs.frozen, inputs.batch).compile()
         cost = compiled.cost_analysis()
         cost = cost[0] if isinstance(cost, list) else cost
         row = {"preset": a.preset, "model": model, "train_flags": a.train_flags, "device": jax.devices()[0].device_kind,
-               "jax": jax.__version__, "batch_size": inputs.cfg.finetune.batch_size, "bf16": inputs.cfg.bf16,
+               "jax": jax.__version__, "batch_size": inputs.batch_size, "bf16": inputs.cfg.bf16,
                "flops": cost.get("flops"), "bytes_accessed": cost.get("bytes accessed"),
                "flops_per_byte": cost["flops"] / cost["bytes accessed"] if cost.get("bytes accessed") else None}
         record(row)

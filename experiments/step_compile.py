@@ -1,5 +1,5 @@
-"""Compile time of a preset's finetune step from an empty cache, as the trainer compiles it and without the
-networks' compiler options.
+"""Compile time and memory of a preset's train step (the finetune's, or any stage's) from an empty cache, as
+the trainer compiles it and without the networks' compiler options.
 
     python -m experiments.step_compile --preset tiny --models sva dp_tr --out experiments/results/step_compile_cpu2.json
 
@@ -7,8 +7,15 @@ networks' compiler options.
 emitters on for this program although the process turns them off for MJX; on a GPU, Triton's GEMM fusions
 off); ``process_flags`` is the same step under the process's flags alone (plain ``jax.jit``), as it was
 compiled before. Each variant is lowered and compiled with JAX's persistent cache off, then
-run once on the same random batch, whose loss and gradient norm must agree. Appends one row per
-(model, variant) to the list at --out.
+run once on the same random batch, whose loss and gradient norm must agree. Each row has the compiled
+program's memory (XLA's ``memory_analysis``: ``temp_bytes``, the one scratch buffer a step asks for, beside
+its argument and output bytes). Appends one row per (model, stage, variant) to the list at --out.
+
+``--stages vae pretrain finetune`` does each stage's step in turn (the vae stage's step is the VAE's on
+frames, at the preset's vae batch):
+
+    python -m experiments.step_compile --preset gpu --models sva --stages vae --variants model_options \
+        --option-sets xla_gpu_enable_triton_gemm=true --timed-steps 20
 
 ``--option-sets`` adds one variant per set of XLA options given to this program alone on top of the
 trainer's (``key=value[,key=value]``), to try what a compiler option buys and costs on a GPU:
@@ -23,7 +30,7 @@ compiles faster but gives slower kernels shows as a larger ``step_ms``.
 from __future__ import annotations
 
 import dataclasses
-import functools
+import itertools
 import os
 import time
 from collections.abc import Sequence
@@ -36,12 +43,13 @@ from sva_jax import cli
 class Args:
     preset: str = "gpu"
     models: tuple[Literal["sva", "uva", "dp", "dp_tr"], ...] = ("sva",)
+    stages: tuple[Literal["vae", "pretrain", "finetune"], ...] = ("finetune",)  # each a model has
     variants: tuple[Literal["model_options", "process_flags"], ...] = ("model_options", "process_flags")
     # more variants: XLA options for this program on top of the trainer's, each "key=value[,key=value]"
     option_sets: tuple[str, ...] = ()
     timed_steps: int = 0  # steps timed after the first run of each variant (0: none)
     train_flags: str = ""  # training flags on top of the preset, with "=": --train-flags="--sva.transformer.dropout 0"
-    batch_size: int | None = None  # default: the preset's finetune batch
+    batch_size: int | None = None  # default: the preset's batch of each stage
     out: str | None = None
 
 
@@ -68,6 +76,16 @@ def parse_options(text: str) -> dict:
     return options
 
 
+def memory_bytes(compiled) -> dict:
+    """XLA's memory analysis of a compiled program: the scratch (temp) buffer a run allocates in one piece,
+    its arguments, outputs and code; {} where the backend gives none."""
+    m = compiled.memory_analysis()
+    if m is None:
+        return {}
+    return {"temp_bytes": int(m.temp_size_in_bytes), "argument_bytes": int(m.argument_size_in_bytes),
+            "output_bytes": int(m.output_size_in_bytes), "code_bytes": int(m.generated_code_size_in_bytes)}
+
+
 def main(argv: Sequence[str] | None = None) -> list:
     a = cli.parse(Args, argv, prog="python -m experiments.step_compile")
     rows, record = cli.result_rows(a.out, "step-compile")  # a rerun appends; each row written when done
@@ -87,28 +105,29 @@ def main(argv: Sequence[str] | None = None) -> list:
 
     from sva_jax import bench
 
-    for model in a.models:
+    for model, stage in itertools.product(a.models, a.stages):
         for variant in (*a.variants, *extra):
             inputs = bench.step_inputs(bench.ModelBench(preset=a.preset, model=model, batch_size=a.batch_size,
                                                         train_flags=a.train_flags,
-                                                        inference_steps=1))  # inference steps: sampling only
+                                                        inference_steps=1), stage)  # inference steps: sampling only
             if variant == "process_flags":
-                jit, options = functools.partial(jax.jit, donate_argnums=(0,)), None  # the state, as the trainer
+                step, options = jax.jit(inputs.train_step, donate_argnums=(0,)), None  # the state, as the trainer
             else:
                 options = {**(runtime.model_compiler_options() or {}), **extra.get(variant, {})} or None
-                jit = functools.partial(runtime.jit_model, compiler_options=extra.get(variant), donate_argnums=(0,))
+                step = inputs.jit(extra.get(variant))
             t = time.perf_counter()
-            lowered = jit(inputs.train_step).lower(inputs.state, inputs.frozen, inputs.batch)
+            lowered = step.lower(inputs.state, inputs.frozen, inputs.batch)
             lower_s = time.perf_counter() - t
             try:
                 compiled = lowered.compile()
             except Exception as e:  # an option this XLA build does not know: say so, go on with the next
                 if variant not in extra:
                     raise
-                record({"preset": a.preset, "model": model, "variant": variant, "compiler_options": options,
-                        "error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"})
+                record({"preset": a.preset, "model": model, "stage": stage, "variant": variant,
+                        "compiler_options": options, "error": f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"})
                 continue
             compile_s = time.perf_counter() - t - lower_s
+            memory = memory_bytes(compiled)
             state, metrics = compiled(inputs.state, inputs.frozen, inputs.batch)
             loss, grad_norm = float(metrics["loss"]), float(metrics["grad_norm"])
             step_ms = None
@@ -118,9 +137,10 @@ def main(argv: Sequence[str] | None = None) -> list:
                     state, metrics = compiled(state, inputs.frozen, inputs.batch)
                 jax.block_until_ready(metrics)
                 step_ms = round((time.perf_counter() - t) / a.timed_steps * 1e3, 2)
-            row = {"preset": a.preset, "model": model, "variant": variant, "device": jax.devices()[0].device_kind,
-                   "jax": jax.__version__, "host_cores": os.cpu_count(), "batch_size": inputs.cfg.finetune.batch_size,
-                   "compiler_options": options, "lower_s": round(lower_s, 2), "compile_s": round(compile_s, 2),
+            row = {"preset": a.preset, "model": model, "stage": stage, "variant": variant,
+                   "device": jax.devices()[0].device_kind, "jax": jax.__version__, "host_cores": os.cpu_count(),
+                   "batch_size": inputs.batch_size, "compiler_options": options, "lower_s": round(lower_s, 2),
+                   "compile_s": round(compile_s, 2), **memory,
                    "loss": loss, "grad_norm": grad_norm, "timed_steps": a.timed_steps, "step_ms": step_ms,
                    "train_flags": a.train_flags,
                    "xla_flags": os.environ.get("XLA_FLAGS", "")}

@@ -299,7 +299,8 @@ def _median_latency(fn, args, repeats: int) -> float:
 
 
 class StepInputs(NamedTuple):
-    """What one finetune step of a preset's model takes, on a random batch of the loader's shapes."""
+    """What one train step of a preset's model takes at one stage (the finetune's by default), on a random
+    batch of the loader's shapes."""
 
     cfg: Any
     program: Any
@@ -309,9 +310,21 @@ class StepInputs(NamedTuple):
     images: dict  # the same batch as images (what a policy sees)
     state: dict
     train_step: Any  # trainer.make_train_step's step, not jitted
+    stage: str = "finetune"
+
+    @property
+    def batch_size(self) -> int:
+        return self.cfg.stage_config(self.stage).batch_size
+
+    def jit(self, compiler_options: dict | None = None):
+        """The step as the benchmarks compile it: ``runtime.jit_model`` (the networks' compiler options, the
+        caller's on top), the state donated as the trainer donates it."""
+        return runtime.jit_model(self.train_step, compiler_options=compiler_options, donate_argnums=(0,))
 
 
-def step_inputs(b: ModelBench) -> StepInputs:
+def step_inputs(b: ModelBench, stage: str = "finetune") -> StepInputs:
+    """``b``'s model at ``stage`` (``b.batch_size``, when given, is that stage's batch): a fresh state, the
+    frozen stages' fresh weights and one random batch."""
     from sva_jax import config as config_lib
     from sva_jax.train import optim, programs, trainer
 
@@ -325,14 +338,17 @@ def step_inputs(b: ModelBench) -> StepInputs:
                                 action_diffusion=dataclasses.replace(cfg.sva.action_diffusion, **inf)),
         dp=dataclasses.replace(cfg.dp, diffusion=dataclasses.replace(cfg.dp.diffusion, **inf)),
     )
-    sc = cfg.finetune if b.batch_size is None else dataclasses.replace(cfg.finetune, batch_size=b.batch_size)
-    cfg = dataclasses.replace(cfg, finetune=sc)
-    d = cfg.data
+    if stage not in cfg.family.stages:
+        cli.fail(f"--stage: --model {b.model} has no {stage} stage (its stages: {', '.join(cfg.family.stages)})")
+    if b.batch_size is not None:
+        cfg = cfg.with_stage_config(stage, batch_size=b.batch_size)
+    sc, d = cfg.stage_config(stage), cfg.data
     key = jax.random.PRNGKey(b.seed)
-    program = programs.build(cfg, "finetune", programs.DataFiles((), ()), ("a task",), latent_scale=1.0,
-                             actionless_windows=b.full_video_head)
-    frozen = {s: programs.build(cfg, s, programs.DataFiles((), ()), ()).init(key) for s in cfg.family.frozen_stages}
-    n, hw = sc.batch_size, (d.image_size, d.image_size, 3)
+    program = programs.build(cfg, stage, programs.DataFiles((), ()), ("a task",), latent_scale=1.0,
+                             actionless_windows=b.full_video_head if stage == "finetune" else True)
+    frozen = {s: programs.build(cfg, s, programs.DataFiles((), ()), ()).init(key)
+              for s in trainer.frozen_stages(cfg, stage)}
+    n, hw = program.windows_per_batch, (d.image_size, d.image_size, 3)
     rng = np.random.default_rng(b.seed)
     fake = {
         "history": rng.uniform(-1, 1, (n, d.history) + hw).astype(np.float32),
@@ -351,7 +367,7 @@ def step_inputs(b: ModelBench) -> StepInputs:
     tx, lr = optim.optimizer(sc, cfg.optim), optim.schedule(sc, cfg.optim)
     state = trainer.init_state(program.init(key), tx)
     return StepInputs(cfg, program, key, frozen, batch, images, state,
-                      trainer.make_train_step(program.loss, tx, lr, cfg.optim, key))
+                      trainer.make_train_step(program.loss, tx, lr, cfg.optim, key), stage)
 
 
 def predictor_inputs(images: dict, text: Any, k: int) -> tuple:
@@ -366,10 +382,11 @@ def bench_models(b: ModelBench) -> dict:
     from sva_jax.train import policy as policy_lib
     from sva_jax.train import trainer
 
-    cfg, program, key, frozen, batch, images, state, train_step = step_inputs(b)
-    params, n = state["params"], cfg.finetune.batch_size
+    inputs = step_inputs(b)
+    cfg, program, key, frozen, batch, images, state, train_step, _ = inputs
+    params, n = state["params"], inputs.batch_size
     flops = trainer.step_flops(train_step, state, frozen, batch)
-    step = runtime.jit_model(train_step, donate_argnums=(0,))
+    step = inputs.jit()
     t = time.perf_counter()
     lowered = step.lower(state, frozen, batch)
     compiled = lowered.compile()

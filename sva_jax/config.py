@@ -37,6 +37,7 @@ from sva_jax.models.vae import VAEConfig
 CONFIG_FORMAT = "sva_jax.train_config/2"
 CONFIG_FORMATS = ("sva_jax.train_config/1", CONFIG_FORMAT)  # readable; older ones go through upgrade()
 STAGES = families.STAGES
+STAGE_FIELDS = {"vae": "vae_stage", "pretrain": "pretrain", "finetune": "finetune"}  # TrainConfig's field of each
 PresetName = Literal["tiny", "demo", "gpu", "paper"]
 PRESETS = typing.get_args(PresetName)
 
@@ -178,7 +179,11 @@ class TrainConfig:
         return tuple(s for s in wanted if self.stage_config(s).steps > 0)
 
     def stage_config(self, stage: str) -> StageConfig:
-        return {"vae": self.vae_stage, "pretrain": self.pretrain, "finetune": self.finetune}[stage]
+        return getattr(self, STAGE_FIELDS[stage])
+
+    def with_stage_config(self, stage: str, **changes) -> TrainConfig:
+        """This config with ``changes`` to ``stage``'s StageConfig (``batch_size=2``)."""
+        return dataclasses.replace(self, **{STAGE_FIELDS[stage]: dataclasses.replace(self.stage_config(stage), **changes)})
 
     def model_config(self) -> Any:
         """The policy model's config with the data-dependent fields filled in (by the model's family)."""

@@ -115,11 +115,28 @@ def test_step_compile_experiment_records_the_step_with_its_options(tmp_path, mon
     assert (row["model"], row["variant"], row["batch_size"]) == ("dp", "model_options", 2)
     assert row["compiler_options"] == {"xla_cpu_use_fusion_emitters": True}
     assert row["compile_s"] > 0 and row["loss"] > 0 and row["grad_norm"] > 0
-    assert row["timed_steps"] == 2 and row["step_ms"] > 0
+    assert row["timed_steps"] == 2 and row["step_ms"] > 0 and row["stage"] == "finetune"
+    assert row["temp_bytes"] > 0 and row["argument_bytes"] > 0  # XLA's memory analysis of the step
     # an option set is compiled on top of the trainer's options; one XLA does not know is a row with its error
     bad = rows[2]
     assert bad["compiler_options"] == {"xla_cpu_use_fusion_emitters": True, "xla_no_such_option": 1}
     assert "xla_no_such_option" in bad["error"] and "compile_s" not in bad
+
+
+def test_step_compile_compiles_another_stages_step(tmp_path, monkeypatch, capsys):
+    """``--stages vae``: the VAE's step on frames at that stage's batch (what an out-of-memory VAE stage on a
+    GPU is measured with); a stage the model does not have is one error line naming it."""
+    from experiments import step_compile
+
+    monkeypatch.setenv("SVA_JAX_CACHE", "0")
+    out = tmp_path / "compile.json"
+    step_compile.main(["--preset", "tiny", "--models", "sva", "--stages", "vae", "--batch-size", "4",
+                       "--variants", "model_options", "--out", str(out)])
+    (row,) = json.loads(out.read_text())
+    assert (row["stage"], row["batch_size"]) == ("vae", 4)
+    assert row["loss"] > 0 and row["temp_bytes"] > 0
+    line = refused_in_one_line(step_compile.main, ["--preset", "tiny", "--models", "dp", "--stages", "vae"], capsys)
+    assert "--stage" in line and "vae" in line
 
 
 def test_step_compile_option_sets_parse_as_typed_values():

@@ -312,7 +312,7 @@ class StageContext:
 
 def _frozen_for(ctx: StageContext, stage: str) -> tuple[dict, float | None]:
     """The family's frozen earlier stages (EMA weights) and, after the vae stage, its latent scale."""
-    needed = _frozen_stages(ctx.cfg, stage)
+    needed = frozen_stages(ctx.cfg, stage)
     for s in needed:
         if ckpt_lib.stage_done(ctx.run_dir, s) is None:
             raise ckpt_lib.RunFolderError(f"{ctx.run_dir}: stage {stage!r} needs a finished {s!r} stage "
@@ -321,7 +321,7 @@ def _frozen_for(ctx: StageContext, stage: str) -> tuple[dict, float | None]:
     return {s: ckpt_lib.final_ema(ctx.run_dir, s)[0] for s in needed}, scale
 
 
-def _frozen_stages(cfg: TrainConfig, stage: str) -> list[str]:
+def frozen_stages(cfg: TrainConfig, stage: str) -> list[str]:
     """The stages before ``stage`` whose weights it uses frozen (the VAE's, for the latent families)."""
     return [s for s in cfg.family.frozen_stages if STAGES.index(s) < STAGES.index(stage)]
 
@@ -545,7 +545,7 @@ def _precompile_next(run: _StageRun) -> None:
     if not later or ckpt_lib.stage_done(ctx.run_dir, later[0]) is not None:
         return
     stage = later[0]
-    if any(ckpt_lib.stage_done(ctx.run_dir, s) is None for s in _frozen_stages(cfg, stage)):
+    if any(ckpt_lib.stage_done(ctx.run_dir, s) is None for s in frozen_stages(cfg, stage)):
         return
     info: dict = {"while": run.stage}
 
