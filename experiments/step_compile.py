@@ -48,6 +48,9 @@ class Args:
     # more variants: XLA options for this program on top of the trainer's, each "key=value[,key=value]"
     option_sets: tuple[str, ...] = ()
     timed_steps: int = 0  # steps timed after the first run of each variant (0: none)
+    # compile and measure only, no run (no loss, no step time): a preset's step on a machine without the
+    # memory for its buffers (the gpu preset's VAE step on the CPU)
+    compile_only: bool = False
     train_flags: str = ""  # training flags on top of the preset, with "=": --train-flags="--sva.transformer.dropout 0"
     batch_size: int | None = None  # default: the preset's batch of each stage
     out: str | None = None
@@ -91,6 +94,8 @@ def main(argv: Sequence[str] | None = None) -> list:
     rows, record = cli.result_rows(a.out, "step-compile")  # a rerun appends; each row written when done
     if a.timed_steps < 0:
         cli.fail("--timed-steps: must be >= 0")
+    if a.compile_only and a.timed_steps:
+        cli.fail("--timed-steps: needs the steps run (leave out --compile-only)")
     extra = {}
     for text in a.option_sets:
         try:
@@ -128,9 +133,10 @@ def main(argv: Sequence[str] | None = None) -> list:
                 continue
             compile_s = time.perf_counter() - t - lower_s
             memory = memory_bytes(compiled)
-            state, metrics = compiled(inputs.state, inputs.frozen, inputs.batch)
-            loss, grad_norm = float(metrics["loss"]), float(metrics["grad_norm"])
-            step_ms = None
+            loss = grad_norm = step_ms = None
+            if not a.compile_only:
+                state, metrics = compiled(inputs.state, inputs.frozen, inputs.batch)
+                loss, grad_norm = float(metrics["loss"]), float(metrics["grad_norm"])
             if a.timed_steps:
                 t = time.perf_counter()
                 for _ in range(a.timed_steps):

@@ -125,16 +125,19 @@ def test_step_compile_experiment_records_the_step_with_its_options(tmp_path, mon
 
 def test_step_compile_compiles_another_stages_step(tmp_path, monkeypatch, capsys):
     """``--stages vae``: the VAE's step on frames at that stage's batch (what an out-of-memory VAE stage on a
-    GPU is measured with); a stage the model does not have is one error line naming it."""
+    GPU is measured with), here compiled and measured only (``--compile-only``: no loss); a stage the model
+    does not have, or steps to time without running them, is one error line naming the flag."""
     from experiments import step_compile
 
     monkeypatch.setenv("SVA_JAX_CACHE", "0")
     out = tmp_path / "compile.json"
     step_compile.main(["--preset", "tiny", "--models", "sva", "--stages", "vae", "--batch-size", "4",
-                       "--variants", "model_options", "--out", str(out)])
+                       "--variants", "model_options", "--compile-only", "--out", str(out)])
     (row,) = json.loads(out.read_text())
     assert (row["stage"], row["batch_size"]) == ("vae", 4)
-    assert row["loss"] > 0 and row["temp_bytes"] > 0
+    assert row["loss"] is None and row["step_ms"] is None and row["temp_bytes"] > 0
+    line = refused_in_one_line(step_compile.main, ["--preset", "tiny", "--compile-only", "--timed-steps", "2"], capsys)
+    assert "--timed-steps" in line
     line = refused_in_one_line(step_compile.main, ["--preset", "tiny", "--models", "dp", "--stages", "vae"], capsys)
     assert "--stage" in line and "vae" in line
 
