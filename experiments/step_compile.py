@@ -43,7 +43,8 @@ from sva_jax import cli
 class Args:
     preset: str = "gpu"
     models: tuple[Literal["sva", "uva", "dp", "dp_tr"], ...] = ("sva",)
-    stages: tuple[Literal["vae", "pretrain", "finetune"], ...] = ("finetune",)  # each a model has
+    # the stages whose step is compiled, each for the models that have it
+    stages: tuple[Literal["vae", "pretrain", "finetune"], ...] = ("finetune",)
     variants: tuple[Literal["model_options", "process_flags"], ...] = ("model_options", "process_flags")
     # more variants: XLA options for this program on top of the trainer's, each "key=value[,key=value]"
     option_sets: tuple[str, ...] = ()
@@ -109,8 +110,14 @@ def main(argv: Sequence[str] | None = None) -> list:
     import jax
 
     from sva_jax import bench
+    from sva_jax.models import families
 
-    for model, stage in itertools.product(a.models, a.stages):
+    runs = [(m, s) for m, s in itertools.product(a.models, a.stages) if s in families.get(m).stages]
+    for stage in a.stages:
+        if all(stage not in families.get(m).stages for m in a.models):
+            cli.fail(f"--stages: no model of --models {' '.join(a.models)} has a {stage} stage")
+
+    for model, stage in runs:
         for variant in (*a.variants, *extra):
             inputs = bench.step_inputs(bench.ModelBench(preset=a.preset, model=model, batch_size=a.batch_size,
                                                         train_flags=a.train_flags,

@@ -338,8 +338,6 @@ def step_inputs(b: ModelBench, stage: str = "finetune") -> StepInputs:
                                 action_diffusion=dataclasses.replace(cfg.sva.action_diffusion, **inf)),
         dp=dataclasses.replace(cfg.dp, diffusion=dataclasses.replace(cfg.dp.diffusion, **inf)),
     )
-    if stage not in cfg.family.stages:
-        cli.fail(f"--stage: --model {b.model} has no {stage} stage (its stages: {', '.join(cfg.family.stages)})")
     if b.batch_size is not None:
         cfg = cfg.with_stage_config(stage, batch_size=b.batch_size)
     sc, d = cfg.stage_config(stage), cfg.data

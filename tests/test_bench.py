@@ -139,7 +139,7 @@ def test_step_compile_compiles_another_stages_step(tmp_path, monkeypatch, capsys
     line = refused_in_one_line(step_compile.main, ["--preset", "tiny", "--compile-only", "--timed-steps", "2"], capsys)
     assert "--timed-steps" in line
     line = refused_in_one_line(step_compile.main, ["--preset", "tiny", "--models", "dp", "--stages", "vae"], capsys)
-    assert "--stage" in line and "vae" in line
+    assert "--stages" in line and "vae" in line
 
 
 def test_step_compile_option_sets_parse_as_typed_values():
