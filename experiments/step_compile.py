@@ -125,7 +125,7 @@ def main(argv: Sequence[str] | None = None) -> list:
             if variant == "process_flags":
                 step, options = jax.jit(inputs.train_step, donate_argnums=(0,)), None  # the state, as the trainer
             else:
-                options = {**(runtime.model_compiler_options() or {}), **extra.get(variant, {})} or None
+                options = runtime.model_options_with(extra.get(variant))  # what inputs.jit compiles with
                 step = inputs.jit(extra.get(variant))
             t = time.perf_counter()
             lowered = step.lower(inputs.state, inputs.frozen, inputs.batch)

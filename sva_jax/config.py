@@ -255,7 +255,7 @@ def _gpu() -> TrainConfig:
         preset="gpu", bf16=True, log_every=50, checkpoint_every=1000, sample_every=0,
         data=DataConfig(num_workers=12, prefetch=8),
         # XLA's attention: cuDNN's fused kernel is 9 % faster on the bench's step but its finetune went NaN at
-        # step 36 of a recipe run with words (BUILD_NOTES.md, "cuDNN's attention in a recipe run")
+        # step 36 of a recipe run with words (BUILD_NOTES.md, "The ninth run")
         vae_stage=StageConfig(steps=800, batch_size=64, lr=2e-4, warmup_steps=100),
         pretrain=StageConfig(steps=400, batch_size=64, lr=2e-4, warmup_steps=50),
         # 5,000 steps of the 57.6 ms SVA step take the time 4,000 took at 76.8 ms, before the video head ran

@@ -83,13 +83,16 @@ def model_compiler_options() -> dict | None:
     return None
 
 
+def model_options_with(compiler_options: dict | None = None) -> dict | None:
+    """:func:`model_compiler_options` with ``compiler_options`` of the caller's own on top (None: neither)."""
+    return {**(model_compiler_options() or {}), **(compiler_options or {})} or None
+
+
 def jit_model(fn, compiler_options: dict | None = None, **kwargs):
-    """``jax.jit`` for a program of the networks alone (no MJX inside): :func:`model_compiler_options`,
-    with ``compiler_options`` of the caller's own on top."""
+    """``jax.jit`` for a program of the networks alone (no MJX inside): :func:`model_options_with`."""
     import jax
 
-    options = {**(model_compiler_options() or {}), **(compiler_options or {})}
-    return jax.jit(fn, compiler_options=options or None, **kwargs)
+    return jax.jit(fn, compiler_options=model_options_with(compiler_options), **kwargs)
 
 
 def on_host():

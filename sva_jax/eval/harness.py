@@ -258,7 +258,8 @@ def _compile_side_by_side(jobs: dict[str, Callable[[], Any]]) -> tuple[dict, dic
 
     t0 = time.perf_counter()
     with concurrent.futures.ThreadPoolExecutor(len(jobs), thread_name_prefix="eval-compile") as pool:
-        done = {name: f.result() for name, f in [(n, pool.submit(timed, j)) for n, j in jobs.items()]}
+        futures = {name: pool.submit(timed, job) for name, job in jobs.items()}
+        done = {name: f.result() for name, f in futures.items()}
     return ({n: r for n, (r, _) in done.items()}, {n: s for n, (_, s) in done.items()},
             time.perf_counter() - t0)
 
