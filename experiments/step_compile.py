@@ -9,7 +9,9 @@ off); ``process_flags`` is the same step under the process's flags alone (plain 
 compiled before. Each variant is lowered and compiled with JAX's persistent cache off, then
 run once on the same random batch, whose loss and gradient norm must agree. Each row has the compiled
 program's memory (XLA's ``memory_analysis``: ``temp_bytes``, the one scratch buffer a step asks for, beside
-its argument and output bytes). Appends one row per (model, stage, variant) to the list at --out.
+its argument and output bytes) and the step's model FLOPs (matmuls and convolutions counted on its jaxpr, as
+the trainer's MFU counts them: ``model_flops``), so two --train-flags runs compare what a size costs without
+timing it. Appends one row per (model, stage, variant) to the list at --out.
 
 ``--stages vae pretrain finetune`` does each stage's step in turn (the vae stage's step is the VAE's on
 frames, at the preset's vae batch):
@@ -111,6 +113,7 @@ def main(argv: Sequence[str] | None = None) -> list:
 
     from sva_jax import bench
     from sva_jax.models import families
+    from sva_jax.train import trainer
 
     runs = [(m, s) for m, s in itertools.product(a.models, a.stages) if s in families.get(m).stages]
     for stage in a.stages:
@@ -122,6 +125,7 @@ def main(argv: Sequence[str] | None = None) -> list:
             inputs = bench.step_inputs(bench.ModelBench(preset=a.preset, model=model, batch_size=a.batch_size,
                                                         train_flags=a.train_flags,
                                                         inference_steps=1), stage)  # inference steps: sampling only
+            flops = trainer.step_flops(inputs.train_step, inputs.state, inputs.frozen, inputs.batch)
             if variant == "process_flags":
                 step, options = jax.jit(inputs.train_step, donate_argnums=(0,)), None  # the state, as the trainer
             else:
@@ -153,7 +157,7 @@ def main(argv: Sequence[str] | None = None) -> list:
             row = {"preset": a.preset, "model": model, "stage": stage, "variant": variant,
                    "device": jax.devices()[0].device_kind, "jax": jax.__version__, "host_cores": os.cpu_count(),
                    "batch_size": inputs.batch_size, "compiler_options": options, "lower_s": round(lower_s, 2),
-                   "compile_s": round(compile_s, 2), **memory,
+                   "compile_s": round(compile_s, 2), "model_flops": flops, **memory,
                    "loss": loss, "grad_norm": grad_norm, "timed_steps": a.timed_steps, "step_ms": step_ms,
                    "train_flags": a.train_flags,
                    "xla_flags": os.environ.get("XLA_FLAGS", "")}

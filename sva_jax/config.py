@@ -254,6 +254,9 @@ def _gpu() -> TrainConfig:
     return TrainConfig(
         preset="gpu", bf16=True, log_every=50, checkpoint_every=1000, sample_every=0,
         data=DataConfig(num_workers=12, prefetch=8),
+        # SVA told the task in words as well as by the trace: 82 / 90 held-out successes against 62 and 63 / 90 of
+        # two trainings by the trace alone (BUILD_NOTES.md, "The tenth run"); --sva.no-use-lang for the trace alone
+        sva=SVAConfig(use_lang=True),
         # XLA's attention: cuDNN's fused kernel is 9 % faster on the bench's step but its finetune went NaN at
         # step 36 of a recipe run with words (BUILD_NOTES.md, "The ninth run")
         vae_stage=StageConfig(steps=800, batch_size=64, lr=2e-4, warmup_steps=100),

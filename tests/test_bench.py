@@ -117,6 +117,7 @@ def test_step_compile_experiment_records_the_step_with_its_options(tmp_path, mon
     assert row["compile_s"] > 0 and row["loss"] > 0 and row["grad_norm"] > 0
     assert row["timed_steps"] == 2 and row["step_ms"] > 0 and row["stage"] == "finetune"
     assert row["temp_bytes"] > 0 and row["argument_bytes"] > 0  # XLA's memory analysis of the step
+    assert row["model_flops"] > 0  # counted on the step's jaxpr, as the trainer's MFU is
     # an option set is compiled on top of the trainer's options; one XLA does not know is a row with its error
     bad = rows[2]
     assert bad["compiler_options"] == {"xla_cpu_use_fusion_emitters": True, "xla_no_such_option": 1}
@@ -135,7 +136,7 @@ def test_step_compile_compiles_another_stages_step(tmp_path, monkeypatch, capsys
                        "--variants", "model_options", "--compile-only", "--out", str(out)])
     (row,) = json.loads(out.read_text())
     assert (row["stage"], row["batch_size"]) == ("vae", 4)
-    assert row["loss"] is None and row["step_ms"] is None and row["temp_bytes"] > 0
+    assert row["loss"] is None and row["step_ms"] is None and row["temp_bytes"] > 0 and row["model_flops"] > 0
     line = refused_in_one_line(step_compile.main, ["--preset", "tiny", "--compile-only", "--timed-steps", "2"], capsys)
     assert "--timed-steps" in line
     line = refused_in_one_line(step_compile.main, ["--preset", "tiny", "--models", "dp", "--stages", "vae"], capsys)

@@ -285,6 +285,11 @@ def test_cli_parses_presets_and_aliases(capsys):
     mcfg = cfg.model_config()
     assert mcfg.trace_mode == "none" and mcfg.use_lang and mcfg.compute_dtype == "bfloat16"
     assert parse([]).preset == "demo" and parse(["--preset=tiny"]).data.image_size == 16
+    # the gpu preset's SVA takes the task's words besides the trace; --sva.no-use-lang: the trace alone
+    gpu_sva = parse(["--preset", "gpu"]).model_config()
+    assert (gpu_sva.trace_mode, gpu_sva.use_lang) == ("channel", True)
+    assert parse(["--preset", "gpu", "--sva.no-use-lang"]).model_config().use_lang is False
+    assert parse([]).model_config().use_lang is False
     sva = parse(["--preset", "tiny", "--trace-mode", "sequence", "--data.history", "3", "--data.future", "3"])
     assert sva.resolved_run_dir() == "runs/tiny-sva-sequence"
     assert (sva.model_config().trace_mode, sva.model_config().n_history) == ("sequence", 3)
