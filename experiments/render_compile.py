@@ -49,9 +49,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     env = env_lib.TabletopEnv(tasks, env_lib.EnvConfig(image_size=(a.image_size,) * 2, render=False))
     rcfg = render_lib.RenderConfig(height=a.image_size, width=a.image_size, shadows=a.variant == "shadows")
     renderer = render_lib.Renderer(env.mj_model, rcfg)
-    ids = [i % len(tasks) for i in range(a.batch)]
-    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), a.batch), env.task_batch(ids))
-    poses = render_lib.Poses.from_data(state.data)
+    poses = host_poses(env, a.batch)
     frames = render_lib.FrameRenderer(renderer, a.chunk, a.render_device)  # what every session renders through
     compile_s = frames.compile()
     frames.render(poses)
@@ -72,6 +70,33 @@ def main(argv: Sequence[str] | None = None) -> dict:
                 rows = json.load(f)
         io.write_json(a.out, rows + [row], indent=1)
     return row
+
+
+def host_poses(env, batch: int, seed: int = 0):
+    """The renderer's input for ``batch`` worlds (task i % tasks, initial states sampled from ``seed``), posed
+    by MuJoCo's C kinematics on the host: no MJX program is compiled, on any device, for a frame rate that
+    does not depend on where the poses came from, and the same frames (checksum) as MJX's reset gives. The
+    2-core CPU's probe (``--render-device cpu --batch 64``) took 17.9 s this way against 25.5 s with MJX's
+    reset compiled, which a GPU session's render-device probe compiled on the GPU."""
+    import jax
+    import mujoco
+    import numpy as np
+
+    from sva_jax.sim import render as render_lib
+
+    ids = [i % len(env.tasks) for i in range(batch)]
+    with jax.default_device(jax.devices("cpu")[0]):  # the sampling of the objects' places: a small program
+        qpos = np.asarray(jax.jit(jax.vmap(env.initial_qpos))(jax.random.split(jax.random.PRNGKey(seed), batch),
+                                                              env.task_batch(ids)))
+    m, d = env.mj_model, mujoco.MjData(env.mj_model)
+    rows = []
+    for q in qpos:
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        rows.append((d.geom_xpos.copy(), d.geom_xmat.reshape(-1, 3, 3).copy(), d.cam_xpos.copy(),
+                     d.cam_xmat.reshape(-1, 3, 3).copy()))
+    return render_lib.Poses(*(np.stack(x).astype(np.float32) for x in zip(*rows)))
 
 
 if __name__ == "__main__":
