@@ -7,7 +7,7 @@
 # Steps (each skipped when its output exists, so a chain of time-limited invocations converges):
 #   1. data:  python -m sva_jax.data.generate --suite tiny --demos 50 (128x128) into $DATA
 #   2. train: python -m sva_jax.train --preset gpu --model M for every M in $MODELS, concurrently on the one GPU
-#             (each process takes $MEM_FRACTION of its memory, 0.9 / the number of models by default); every invocation stops itself after
+#             (each process takes its share of the GPU's memory, below); every invocation stops itself after
 #             $TIME_LIMIT_S seconds with a checkpoint and the next one resumes it exactly (--resume)
 #   3. eval:  python -m sva_jax.eval --traces held_out (and --traces train: the policy's own training demos)
 #             for every trained model, concurrently
@@ -23,16 +23,24 @@ source "$(dirname "${BASH_SOURCE[0]}")/recipe_data.sh"  # PRESET DEMOS VALID IMA
 ROOT=${ROOT:-runs/$PRESET-session}
 MODELS=${MODELS:-"sva dp_tr"}
 TIME_LIMIT_S=${TIME_LIMIT_S:-0}
-# each training process's share of the GPU's memory: 0.9 split between the models that train at once (one:
-# 0.9; two: 0.45). SVA's VAE step, alone on an H100 at 0.45, died asking for one 18.4 GiB buffer (BUILD_NOTES.md)
-n_models=$(wc -w <<<"$MODELS")
-MEM_FRACTION=${MEM_FRACTION:-$(awk -v n="$n_models" 'BEGIN { printf "%.2f", 0.9 / (n > 0 ? n : 1) }')}
+# each training process's share of the GPU's memory (MEM_FRACTION: the same for every model): 0.9 split between
+# the models that train at once, the latent models (sva, uva) two parts each and the diffusion policies (dp,
+# dp_tr) one: "sva dp_tr" 0.60 and 0.30. SVA's VAE step asks for one 18.42 GiB scratch buffer (H100), which it
+# did not find in one piece of a 0.45 share (BUILD_NOTES.md, "The ninth run", "The tenth run")
+MEM_FRACTION=${MEM_FRACTION:-}
+mem_parts() { case $1 in sva|uva) echo 2 ;; *) echo 1 ;; esac; }
+mem_total=0
+for m in $MODELS; do mem_total=$((mem_total + $(mem_parts "$m"))); done
+mem_fraction() {  # $1: a model of $MODELS
+  if [[ -n "$MEM_FRACTION" ]]; then echo "$MEM_FRACTION"; return; fi
+  awk -v p="$(mem_parts "$1")" -v t="$mem_total" 'BEGIN { printf "%.2f", 0.9 * p / (t > 0 ? t : 1) }'
+}
 TRAIN_FLAGS=${TRAIN_FLAGS:-}
 EVAL_FLAGS=${EVAL_FLAGS:-}  # extra sva_jax.eval flags (e.g. --seeds 1), for every evaluation
 EVAL_SETS=${EVAL_SETS:-"held_out train"}
 VIDEOS=${VIDEOS:-0}  # rollouts per task each evaluation saves as mp4 (the first of each task, pass or fail)
 RENDER_DEVICE=${RENDER_DEVICE:-auto}  # cpu: frames rendered on the host, no GPU compile of the renderer;
-# auto: cpu where the host renders >= $CPU_RENDER_FPS frames/s (measured first, ~20 s), i.e. a session's
+# auto: cpu where the host renders >= $CPU_RENDER_FPS frames/s (measured first: 32 s of the tenth run, MJX's reset compiled for the poses then; MuJoCo's C kinematics since), i.e. a session's
 # ~25,000 frames in under 3 minutes, less than the renderer's GPU compile (4.3 min H100, 6.7 min H200);
 # an H200 host's 16 cores rendered 299 frames/s, and the full recipe ran in 17 min 40 s (BUILD_NOTES.md).
 # default: the default backend (the GPU), its render compile paid once per machine
@@ -75,7 +83,7 @@ train_one() {
   local model=$1 run="$ROOT/$1" resume=()
   [[ -f "$run/config.json" ]] && resume=(--resume)
   [[ -f "$run/finetune/done.json" ]] && return 0
-  XLA_PYTHON_CLIENT_MEM_FRACTION=$MEM_FRACTION python -m sva_jax.train --preset "$PRESET" --model "$model" \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$(mem_fraction "$model") python -m sva_jax.train --preset "$PRESET" --model "$model" \
     --run-dir "$run" --data.data-dir "$DATA" --data.image-size "$IMAGE_SIZE" --data.after-success "$AFTER_SUCCESS" \
     --time-limit-s "$TIME_LIMIT_S" "${resume[@]}" $TRAIN_FLAGS \
     >>"$ROOT/logs/train-$model.log" 2>&1
@@ -84,7 +92,7 @@ train_one() {
 eval_one() {
   local model=$1 traces=$2 run="$ROOT/$1"
   [[ -f "$ROOT/results/$model-$traces.json" ]] && return 0
-  XLA_PYTHON_CLIENT_MEM_FRACTION=$MEM_FRACTION python -m sva_jax.eval --run-dir "$run" --traces "$traces" \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$(mem_fraction "$model") python -m sva_jax.eval --run-dir "$run" --traces "$traces" \
     --videos-per-task "$VIDEOS" --render-device "$RENDER_DEVICE" --no-progress $EVAL_FLAGS >>"$ROOT/logs/eval-$model-$traces.log" 2>&1 \
     && cp "$run/eval/$traces/metrics.json" "$ROOT/results/$model-$traces.json"
 }
@@ -100,7 +108,7 @@ run_model() {  # train, then evaluate on every trace set: each model's results a
 }
 
 [[ -n "$bench_pid" ]] && { wait "$bench_pid"; echo "$(stamp) bench: done"; }
-echo "$(stamp) models: $MODELS (concurrently)"
+echo "$(stamp) models: $MODELS (concurrently; memory:$(for m in $MODELS; do printf ' %s %s' "$m" "$(mem_fraction "$m")"; done))"
 pids=()
 for m in $MODELS; do run_model "$m" & pids+=($!); done
 status=0

@@ -369,6 +369,7 @@ def test_gpu_session_script_trains_evaluates_and_resumes_on_the_tiny_preset(data
     assert first.returncode == 0, first.stdout + first.stderr[-3000:]
     assert "data: done" in first.stdout and "train sva: done" in first.stdout and "eval sva --traces held_out: done" in first.stdout
     assert "render device: cpu (the host CPU renders" in first.stdout, first.stdout
+    assert "models: sva (concurrently; memory: sva 0.90)" in first.stdout  # one model: the whole 0.9 share
     metrics = json.load(open(root / "results" / "sva-held_out.json"))
     assert metrics["metrics"]["episodes"] == len(TASKS)  # one valid demo per task x --seeds 1 (EVAL_FLAGS)
     videos = sorted(os.listdir(root / "sva" / "eval" / "held_out" / "videos"))
