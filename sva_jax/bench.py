@@ -19,7 +19,9 @@ first if missing) and reports held-out reconstruction PSNR.
 ``loader`` measures a stage's training input on the preset's dataset, for one model (default DP-Tr's
 finetune): the host's time per batch on one thread, the copy of its model inputs to the device, their
 bytes, and batches/s with the loader's threads; with ``--before`` (default) also the loader as it was
-(float images made on the host, every window frame read). SVA / UVA read a stand-in latent cache.
+(float images made on the host, every window frame read). SVA / UVA read a stand-in latent cache. With
+``--steps N``, the stage's train step in the trainer's loop on one fixed batch, beside the loader's threads,
+and fed by them (:func:`step_loop`): what the input pipeline costs a training step.
 Numbers are printed and written as JSON.
 """
 
@@ -510,12 +512,14 @@ class LoaderBench:
     warmup: int = 4
     workers: tuple[int, ...] = ()  # loader threads to measure with (default: the preset's data.num_workers)
     before: bool = True  # also the loader as it was: float images made on the host, every window frame read
+    # train steps timed in the trainer's loop three ways (:func:`step_loop`), after 3 warm-up steps (0: none)
+    steps: int = 0
     seed: int = 0
     out: str | None = None
 
     def __post_init__(self):
-        if self.batches < 1 or self.warmup < 0 or any(w < 1 for w in self.workers):
-            raise ValueError("--batches must be >= 1, --warmup >= 0 and every --workers >= 1")
+        if self.batches < 1 or self.warmup < 0 or any(w < 1 for w in self.workers) or self.steps < 0:
+            raise ValueError("--batches must be >= 1, --warmup >= 0, every --workers >= 1 and --steps >= 0")
         from sva_jax.models import families
 
         stages = families.get(self.model).stages
@@ -586,7 +590,64 @@ def bench_loader(b: LoaderBench) -> dict:
                     "batches_per_s"]
         results["variants"][name] = row
         print(f"{name}: " + ", ".join(f"{k} {v:.4g}" for k, v in row.items()), flush=True)
+    if b.steps:
+        results["step_loop"] = step_loop(cfg, program, stats, tables, b.stage, b.steps, b.seed)
     return results
+
+
+STEP_FEEDS = ("fixed", "loader_beside", "loader")
+
+
+def step_loop(cfg, program, stats, tables, stage: str, steps: int, seed: int = 0) -> dict:
+    """The stage's train step (fresh weights) run ``steps`` times in the trainer's loop (enqueue a step, then
+    wait for the one before to check its loss) fed three ways: ``fixed``, one batch left on the device (the
+    models bench's number); ``loader_beside``, the same while each step also takes a batch from the loader,
+    whose threads then work at the step's pace as in training (what they take from the host that launches
+    the step); ``loader``, each step's batch from the loader through ``model_inputs`` and onto the device as
+    the trainer puts it. Per feed: ms per step and the loop's waits (trainer.WAITS) in ms per step."""
+    from sva_jax.train import optim, programs, sharding, trainer
+
+    key = jax.random.PRNGKey(seed)
+    sc = cfg.stage_config(stage)
+    tx, lr = optim.optimizer(sc, cfg.optim), optim.schedule(sc, cfg.optim)
+    state = trainer.init_state(program.init(key), tx)
+    frozen = {s: programs.build(cfg, s, programs.DataFiles((), ()), ()).init(key)
+              for s in trainer.frozen_stages(cfg, stage)}
+    step = runtime.jit_model(trainer.make_train_step(program.loss, tx, lr, cfg.optim, key), donate_argnums=(0,))
+    mesh = sharding.make_mesh(jax.devices()[:1])
+    out: dict = {"steps": steps, "batch_size": program.windows_per_batch, "workers": cfg.data.num_workers}
+    with trainer.stage_loader(cfg, program, stats, program.windows_per_batch, seed, tables) as loader:
+        def from_loader():
+            return sharding.global_batch(program.model_inputs(next(loader)), mesh)
+
+        fixed = from_loader()
+        t = time.perf_counter()
+        compiled = step.lower(state, frozen, fixed).compile()
+        out["compile_s"] = time.perf_counter() - t
+        feeds = {"fixed": lambda: fixed, "loader_beside": lambda: (next(loader), fixed)[1], "loader": from_loader}
+        for name in STEP_FEEDS:
+            waits, pending = dict.fromkeys(trainer.WAITS, 0.0), None
+            for i in range(3 + steps):
+                if i == 3:  # warm-up done: the device drained, the clocks start
+                    jax.block_until_ready(pending)
+                    waits, pending, start = dict.fromkeys(trainer.WAITS, 0.0), None, time.perf_counter()
+                t = time.perf_counter()
+                batch = feeds[name]()
+                t1 = time.perf_counter()
+                state, metrics = compiled(state, frozen, batch)
+                t2 = time.perf_counter()
+                if pending is not None:
+                    float(pending["loss"])
+                waits["input"] += t1 - t
+                waits["dispatch"] += t2 - t1
+                waits["device"] += time.perf_counter() - t2
+                pending = metrics
+            jax.block_until_ready(pending)
+            out[name] = {"ms_per_step": 1000 * (time.perf_counter() - start) / steps,
+                         **{f"{k}_ms": 1000 * v / steps for k, v in waits.items()}}
+            print(f"step loop, {name}: {out[name]['ms_per_step']:.1f} ms a step (waits: "
+                  + ", ".join(f"{k} {out[name][f'{k}_ms']:.1f}" for k in trainer.WAITS) + " ms)", flush=True)
+    return out
 
 
 BENCHES = {"sim": (SimBench, bench_sim), "models": (ModelBench, bench_models), "vae": (VAEBench, bench_vae),

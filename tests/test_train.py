@@ -732,9 +732,17 @@ def test_loader_bench_measures_the_stage_loader_now_and_as_before(data_dir, tmp_
     assert all(row[f"batches_per_s_{w}_workers"] > 0 and row["host_ms_per_batch"] > 0
                for row in (now, before) for w in (1, 2))
     bench.main(["loader", "--preset", "tiny", "--model", "sva", "--data-dir", data_dir, "--batches", "2",
-                "--warmup", "0", "--no-before", "--out", str(out)])
+                "--warmup", "0", "--no-before", "--steps", "2", "--out", str(out)])
     doc = json.loads(out.read_text())
     assert doc["latent_cache"] and doc["frames_read"] is None and list(doc["variants"]) == ["now"]
+    # --steps: the finetune step in the trainer's loop on a fixed batch, beside the loader, fed by it
+    loop = doc["step_loop"]
+    assert loop["steps"] == 2 and loop["compile_s"] > 0 and loop["batch_size"] == doc["batch_size"]
+    for feed in bench.STEP_FEEDS:
+        row = loop[feed]
+        assert row["ms_per_step"] > 0 and row["dispatch_ms"] > 0, (feed, row)
+        assert row["input_ms"] + row["dispatch_ms"] + row["device_ms"] <= row["ms_per_step"] * 1.01, (feed, row)
+    assert loop["loader"]["input_ms"] > loop["fixed"]["input_ms"]  # the loader's batch and its copy, per step
     line = refused_in_one_line(bench.main, ["loader", "--workers", "0"], capsys)
     assert line.startswith("error: Error parsing LoaderBench: --batches must be"), line
     line = refused_in_one_line(bench.main, ["loader", "--stage", "vae"], capsys)  # DP-Tr has no vae stage
