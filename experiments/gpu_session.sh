@@ -40,7 +40,8 @@ EVAL_FLAGS=${EVAL_FLAGS:-}  # extra sva_jax.eval flags (e.g. --seeds 1), for eve
 EVAL_SETS=${EVAL_SETS:-"held_out train"}
 VIDEOS=${VIDEOS:-0}  # rollouts per task each evaluation saves as mp4 (the first of each task, pass or fail)
 RENDER_DEVICE=${RENDER_DEVICE:-auto}  # cpu: frames rendered on the host, no GPU compile of the renderer;
-# auto: cpu where the host renders >= $CPU_RENDER_FPS frames/s (measured first: 32 s of the tenth run, MJX's reset compiled for the poses then; MuJoCo's C kinematics since), i.e. a session's
+# auto: cpu where the host renders >= $CPU_RENDER_FPS frames/s (measured first: 32 s of the tenth run, when MJX's
+# reset was compiled for the probe's poses; MuJoCo's C kinematics pose them since), i.e. a session's
 # ~25,000 frames in under 3 minutes, less than the renderer's GPU compile (4.3 min H100, 6.7 min H200);
 # an H200 host's 16 cores rendered 299 frames/s, and the full recipe ran in 17 min 40 s (BUILD_NOTES.md).
 # default: the default backend (the GPU), its render compile paid once per machine

@@ -328,7 +328,7 @@ def step_inputs(b: ModelBench, stage: str = "finetune") -> StepInputs:
     """``b``'s model at ``stage`` (``b.batch_size``, when given, is that stage's batch): a fresh state, the
     frozen stages' fresh weights and one random batch."""
     from sva_jax import config as config_lib
-    from sva_jax.train import optim, programs, trainer
+    from sva_jax.train import programs
 
     cfg = config_lib.preset(b.preset, model=b.model, latent_cache=b.latent_cache)
     if b.train_flags:
@@ -342,12 +342,10 @@ def step_inputs(b: ModelBench, stage: str = "finetune") -> StepInputs:
     )
     if b.batch_size is not None:
         cfg = cfg.with_stage_config(stage, batch_size=b.batch_size)
-    sc, d = cfg.stage_config(stage), cfg.data
-    key = jax.random.PRNGKey(b.seed)
+    d, key = cfg.data, jax.random.PRNGKey(b.seed)
     program = programs.build(cfg, stage, programs.DataFiles((), ()), ("a task",), latent_scale=1.0,
                              actionless_windows=b.full_video_head if stage == "finetune" else True)
-    frozen = {s: programs.build(cfg, s, programs.DataFiles((), ()), ()).init(key)
-              for s in trainer.frozen_stages(cfg, stage)}
+    frozen = fresh_frozen(cfg, stage, key)
     n, hw = program.windows_per_batch, (d.image_size, d.image_size, 3)
     rng = np.random.default_rng(b.seed)
     fake = {
@@ -364,10 +362,25 @@ def step_inputs(b: ModelBench, stage: str = "finetune") -> StepInputs:
         fake["history"] = rng.normal(size=(n, d.history) + lat).astype(np.float32)
         fake["future"] = rng.normal(size=(n, d.future) + lat).astype(np.float32)
     batch = jax.tree.map(jnp.asarray, program.model_inputs(fake))
+    state, train_step = fresh_step(cfg, program, stage, key)
+    return StepInputs(cfg, program, key, frozen, batch, images, state, train_step, stage)
+
+
+def fresh_step(cfg, program, stage: str, key):
+    """(state, train step not jitted) of ``program`` at ``stage`` as the trainer makes them, fresh weights."""
+    from sva_jax.train import optim, trainer
+
+    sc = cfg.stage_config(stage)
     tx, lr = optim.optimizer(sc, cfg.optim), optim.schedule(sc, cfg.optim)
-    state = trainer.init_state(program.init(key), tx)
-    return StepInputs(cfg, program, key, frozen, batch, images, state,
-                      trainer.make_train_step(program.loss, tx, lr, cfg.optim, key), stage)
+    return trainer.init_state(program.init(key), tx), trainer.make_train_step(program.loss, tx, lr, cfg.optim, key)
+
+
+def fresh_frozen(cfg, stage: str, key) -> dict:
+    """Fresh weights of the stages ``stage`` keeps frozen (SVA's finetune: the VAE)."""
+    from sva_jax.train import programs, trainer
+
+    return {s: programs.build(cfg, s, programs.DataFiles((), ()), ()).init(key)
+            for s in trainer.frozen_stages(cfg, stage)}
 
 
 def predictor_inputs(images: dict, text: Any, k: int) -> tuple:
@@ -605,15 +618,12 @@ def step_loop(cfg, program, stats, tables, stage: str, steps: int, seed: int = 0
     whose threads then work at the step's pace as in training (what they take from the host that launches
     the step); ``loader``, each step's batch from the loader through ``model_inputs`` and onto the device as
     the trainer puts it. Per feed: ms per step and the loop's waits (trainer.WAITS) in ms per step."""
-    from sva_jax.train import optim, programs, sharding, trainer
+    from sva_jax.train import sharding, trainer
 
     key = jax.random.PRNGKey(seed)
-    sc = cfg.stage_config(stage)
-    tx, lr = optim.optimizer(sc, cfg.optim), optim.schedule(sc, cfg.optim)
-    state = trainer.init_state(program.init(key), tx)
-    frozen = {s: programs.build(cfg, s, programs.DataFiles((), ()), ()).init(key)
-              for s in trainer.frozen_stages(cfg, stage)}
-    step = runtime.jit_model(trainer.make_train_step(program.loss, tx, lr, cfg.optim, key), donate_argnums=(0,))
+    state, train_step = fresh_step(cfg, program, stage, key)
+    frozen = fresh_frozen(cfg, stage, key)
+    step = runtime.jit_model(train_step, donate_argnums=(0,))
     mesh = sharding.make_mesh(jax.devices()[:1])
     out: dict = {"steps": steps, "batch_size": program.windows_per_batch, "workers": cfg.data.num_workers}
     with trainer.stage_loader(cfg, program, stats, program.windows_per_batch, seed, tables) as loader:
