@@ -15,6 +15,9 @@ its own action MSE, PSNR, SSIM) are kept too, so models scored on the same windo
 by window later; where two models of the session were (equal window digests), ``paired_open_loop`` has the
 difference of their action MSE with a paired bootstrap interval (``experiments.open_loop``'s), which is
 tighter than the two models' own intervals side by side.
+
+A model folder the session's start line does not name in ``MODELS`` (another session's run, unpacked into the
+same folder or left under the same ROOT) is left out, and listed under ``left_out``.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import dataclasses
 import glob
 import json
 import os
+import re
 from collections.abc import Sequence
 
 import tyro
@@ -101,6 +105,15 @@ def paired(doc: dict) -> dict:
     return out
 
 
+def session_models(lines: Sequence[str]) -> tuple[str, ...] | None:
+    """The models the session's start line names (``MODELS="sva dp_tr"``), or None without that line."""
+    for line in lines:
+        match = re.search(r' start: .*\bMODELS="([^"]*)"', line)
+        if match:
+            return tuple(match.group(1).split())
+    return None
+
+
 def report(session: str) -> dict:
     """Everything under ``session`` the report holds (see the module docstring)."""
     if not os.path.isdir(os.path.join(session, "results")):
@@ -116,9 +129,13 @@ def report(session: str) -> dict:
         with open(log) as f:
             doc["session_log"] = [line.rstrip("\n") for line in f if line[:2].isdigit() and line[2:3] == ":"]
         doc["session_elapsed"] = elapsed(doc["session_log"])
+    trained = session_models(doc.get("session_log", []))
     for config in sorted(glob.glob(os.path.join(session, "*", "config.json"))):
         model_dir = os.path.dirname(config)
         model = os.path.basename(model_dir)
+        if trained is not None and model not in trained:  # another session's run in the same folder
+            doc.setdefault("left_out", {})[model] = f"not one of this session's MODELS ({' '.join(trained)})"
+            continue
         entry: dict = {"stages": {}, "eval": {}, "summary": {}}
         for done in sorted(glob.glob(os.path.join(model_dir, "*", "done.json"))):
             entry["stages"][os.path.basename(os.path.dirname(done))] = _load(done)

@@ -266,3 +266,22 @@ def test_session_report_pairs_models_scored_on_the_same_windows():
     assert d["windows"] == 40 and d["digest"] == "d1"
     assert d["ci"][0] < d["mean"] < d["ci"][1] < 0  # B below A, the interval excluding 0
     assert abs(d["mean"] - (-0.01 + noise.mean())) < 1e-9
+
+
+def test_session_report_leaves_out_a_model_folder_the_session_did_not_train(tmp_path):
+    """Another session's run in the same folder (an archive unpacked over an earlier one) is not reported as
+    this session's: only the start line's MODELS are, the other folder is listed under left_out."""
+    from experiments import session_report
+
+    (tmp_path / "results").mkdir()
+    for model in ("sva", "uva"):
+        (tmp_path / model / "finetune").mkdir(parents=True)
+        (tmp_path / model / "config.json").write_text("{}")
+        (tmp_path / model / "finetune" / "done.json").write_text(json.dumps({"step": 5000}))
+    (tmp_path / "gpu_session.log").write_text('01:46:32 start: PRESET=gpu MODELS="sva" RENDER_DEVICE=auto\n'
+                                              "02:07:25 done (status 0)\n")
+    doc = session_report.report(str(tmp_path))
+    assert list(doc["models"]) == ["sva"] and doc["models"]["sva"]["stages"]["finetune"]["step"] == 5000
+    assert list(doc["left_out"]) == ["uva"] and "MODELS (sva)" in doc["left_out"]["uva"]
+    (tmp_path / "gpu_session.log").unlink()  # no session log: every folder is reported, as before
+    assert list(session_report.report(str(tmp_path))["models"]) == ["sva", "uva"]
