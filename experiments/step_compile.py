@@ -121,11 +121,13 @@ def main(argv: Sequence[str] | None = None) -> list:
             cli.fail(f"--stages: no model of --models {' '.join(a.models)} has a {stage} stage")
 
     for model, stage in runs:
+        flops = None  # the step's model FLOPs, the same for every variant: counted once
         for variant in (*a.variants, *extra):
             inputs = bench.step_inputs(bench.ModelBench(preset=a.preset, model=model, batch_size=a.batch_size,
                                                         train_flags=a.train_flags,
                                                         inference_steps=1), stage)  # inference steps: sampling only
-            flops = trainer.step_flops(inputs.train_step, inputs.state, inputs.frozen, inputs.batch)
+            if flops is None:
+                flops = trainer.step_flops(inputs.train_step, inputs.state, inputs.frozen, inputs.batch)
             if variant == "process_flags":
                 step, options = jax.jit(inputs.train_step, donate_argnums=(0,)), None  # the state, as the trainer
             else:

@@ -319,9 +319,13 @@ class StepInputs(NamedTuple):
         return self.cfg.stage_config(self.stage).batch_size
 
     def jit(self, compiler_options: dict | None = None):
-        """The step as the benchmarks compile it: ``runtime.jit_model`` (the networks' compiler options, the
-        caller's on top), the state donated as the trainer donates it."""
-        return runtime.jit_model(self.train_step, compiler_options=compiler_options, donate_argnums=(0,))
+        return jit_step(self.train_step, compiler_options)
+
+
+def jit_step(train_step, compiler_options: dict | None = None):
+    """A train step as the benchmarks compile it: ``runtime.jit_model`` (the networks' compiler options, the
+    caller's on top), the state donated as the trainer donates it."""
+    return runtime.jit_model(train_step, compiler_options=compiler_options, donate_argnums=(0,))
 
 
 def step_inputs(b: ModelBench, stage: str = "finetune") -> StepInputs:
@@ -623,7 +627,7 @@ def step_loop(cfg, program, stats, tables, stage: str, steps: int, seed: int = 0
     key = jax.random.PRNGKey(seed)
     state, train_step = fresh_step(cfg, program, stage, key)
     frozen = fresh_frozen(cfg, stage, key)
-    step = runtime.jit_model(train_step, donate_argnums=(0,))
+    step = jit_step(train_step)
     mesh = sharding.make_mesh(jax.devices()[:1])
     out: dict = {"steps": steps, "batch_size": program.windows_per_batch, "workers": cfg.data.num_workers}
     with trainer.stage_loader(cfg, program, stats, program.windows_per_batch, seed, tables) as loader:
