@@ -76,8 +76,9 @@ def host_poses(env, batch: int, seed: int = 0):
     """The renderer's input for ``batch`` worlds (task i % tasks, initial states sampled from ``seed``), posed
     by MuJoCo's C kinematics on the host: no MJX program is compiled, on any device, for a frame rate that
     does not depend on where the poses came from, and the same frames (checksum) as MJX's reset gives. The
-    2-core CPU's probe (``--render-device cpu --batch 64``) took 17.9 s this way against 25.5 s with MJX's
-    reset compiled, which a GPU session's render-device probe compiled on the GPU."""
+    2-core CPU's probe (``--render-device cpu --batch 64``) took 17.9 and 20.0 s this way against 25.5 and
+    23.9 s with MJX's reset compiled, which a GPU session's render-device probe compiled on the GPU
+    (experiments/results/render_probe_poses_cpu2.json)."""
     import jax
     import mujoco
     import numpy as np
