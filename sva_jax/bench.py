@@ -33,6 +33,7 @@ import platform
 import re
 import shlex
 import sys
+import threading
 import time
 from typing import Any, Literal, NamedTuple
 
@@ -527,10 +528,14 @@ class LoaderBench:
     data_dir: str | None = None  # default: the preset's (generated first if missing)
     batches: int = 30  # timed batches of each measurement, after the warm-up ones
     warmup: int = 4
-    workers: tuple[int, ...] = ()  # loader threads to measure with (default: the preset's data.num_workers)
+    workers: tuple[int, ...] = ()  # loader workers to measure with (default: the preset's data.num_workers)
+    processes: bool | None = None  # the workers are processes / threads (default: the preset's data.worker_processes)
     before: bool = True  # also the loader as it was: float images made on the host, every window frame read
     # train steps timed in the trainer's loop three ways (:func:`step_loop`), after 3 warm-up steps (0: none)
     steps: int = 0
+    # also the time to launch a small compiled program from the main thread, alone and while another thread
+    # takes batches as fast as the loader makes them (:func:`launch_ms`): what the workers cost the step's launch
+    launch_probe: bool = False
     seed: int = 0
     out: str | None = None
 
@@ -564,7 +569,9 @@ def bench_loader(b: LoaderBench) -> dict:
     from sva_jax.train import programs, trainer
 
     cfg = config_lib.preset(b.preset, model=b.model)
-    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=b.data_dir or cfg.data.data_dir))
+    processes = cfg.data.worker_processes if b.processes is None else b.processes
+    cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, data_dir=b.data_dir or cfg.data.data_dir,
+                                                            worker_processes=processes))
     trainer.ensure_dataset(cfg)
     files = programs.data_files(cfg)
     datasets = trainer.open_datasets(files, cfg.data.after_success)
@@ -582,7 +589,7 @@ def bench_loader(b: LoaderBench) -> dict:
         variants["before"] = {"float_images": True, "frames_read": None}
     results = {"device": str(device.device_kind), "host_cores": os.cpu_count(), "preset": b.preset,
                "model": b.model, "stage": b.stage, "data_dir": cfg.data.resolved_dir(),
-               "batch_size": rows, "image_size": cfg.data.image_size,
+               "batch_size": rows, "image_size": cfg.data.image_size, "worker_processes": processes,
                "latent_cache": tables is not None, "frames_read": program.frames_read, "variants": {}}
     for name, over in variants.items():
         row: dict = {}
@@ -605,11 +612,43 @@ def bench_loader(b: LoaderBench) -> dict:
             with trainer.stage_loader(cfg, program, stats, rows, b.seed, tables, num_workers=w, **over) as loader:
                 row[f"batches_per_s_{w}_workers"] = loader_lib.measure_throughput(loader, b.batches, b.warmup)[
                     "batches_per_s"]
+                if b.launch_probe:
+                    row[f"launch_ms_{w}_workers"] = launch_ms(loader)
+        if b.launch_probe:
+            row["launch_ms_alone"] = launch_ms()
         results["variants"][name] = row
         print(f"{name}: " + ", ".join(f"{k} {v:.4g}" for k, v in row.items()), flush=True)
     if b.steps:
         results["step_loop"] = step_loop(cfg, program, stats, tables, b.stage, b.steps, b.seed)
     return results
+
+
+def launch_ms(loader=None, launches: int = 200, leaves: int = 400) -> float:
+    """Mean ms to launch (and run) a compiled program over ``leaves`` small arrays, donated, from this thread;
+    with ``loader``, while another thread takes its batches as fast as they come. The program's device work is
+    negligible, so the time is the launch's host work and its waits for the interpreter lock."""
+    step = jax.jit(lambda xs: [x + 1 for x in xs], donate_argnums=0)
+    state = step([jnp.zeros((8, 8)) for _ in range(leaves)])
+    jax.block_until_ready(state)
+    stop = threading.Event()
+
+    def take():
+        while not stop.is_set():
+            next(loader)
+
+    taker = threading.Thread(target=take, daemon=True)
+    if loader is not None:
+        next(loader)  # workers started, the first batches on their way
+        taker.start()
+    t = time.perf_counter()
+    for _ in range(launches):
+        state = step(state)
+    jax.block_until_ready(state)
+    seconds = time.perf_counter() - t
+    stop.set()
+    if loader is not None:
+        taker.join()
+    return 1000 * seconds / launches
 
 
 STEP_FEEDS = ("fixed", "loader_beside", "loader")
@@ -619,7 +658,7 @@ def step_loop(cfg, program, stats, tables, stage: str, steps: int, seed: int = 0
     """The stage's train step (fresh weights) run ``steps`` times in the trainer's loop (enqueue a step, then
     wait for the one before to check its loss) fed three ways: ``fixed``, one batch left on the device (the
     models bench's number); ``loader_beside``, the same while each step also takes a batch from the loader,
-    whose threads then work at the step's pace as in training (what they take from the host that launches
+    whose workers then work at the step's pace as in training (what threads take from the host that launches
     the step); ``loader``, each step's batch from the loader through ``model_inputs`` and onto the device as
     the trainer puts it. Per feed: ms per step and the loop's waits (trainer.WAITS) in ms per step."""
     from sva_jax.train import sharding, trainer

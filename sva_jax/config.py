@@ -73,7 +73,9 @@ class DataConfig:
     # the robot's own state at the current frame as a policy input, LIBERO's low-dimensional observation keys
     # (sva_jax.data.windows.PROPRIO_KEYS), e.g. --data.proprio ee_pos gripper_states; (): images only (the paper)
     proprio: tuple[Literal["ee_pos", "ee_ori", "gripper_states", "joint_states"], ...] = ()
-    num_workers: int = 4  # loader threads
+    num_workers: int = 4  # loader workers
+    # the workers are processes (no interpreter lock shared with the loop that launches the steps), not threads
+    worker_processes: bool = False
     prefetch: int = 4  # batches prepared ahead
 
     def resolved_dir(self) -> str:
@@ -253,7 +255,9 @@ def _gpu() -> TrainConfig:
     held-out evaluation fit about 20 minutes of an H100 (BUILD_NOTES.md, "The gpu recipe")."""
     return TrainConfig(
         preset="gpu", bf16=True, log_every=50, checkpoint_every=1000, sample_every=0,
-        data=DataConfig(num_workers=12, prefetch=8),
+        # loader processes: beside 12 loader threads an H100's SVA finetune step took 127 ms, 67 ms on a batch left on
+        # the device (BUILD_NOTES.md, "What the input pipeline costs a training step")
+        data=DataConfig(num_workers=12, prefetch=8, worker_processes=True),
         # SVA told the task in words as well as by the trace: 82 / 90 held-out successes against 62 and 63 / 90 of
         # two trainings by the trace alone (BUILD_NOTES.md, "The tenth run"); --sva.no-use-lang for the trace alone
         sva=SVAConfig(use_lang=True),
@@ -275,7 +279,8 @@ def _paper() -> TrainConfig:
         checkpoint_every=5000,
         sample_every=10000,
         # The paper's data: LIBERO-10 with actions, LIBERO-90 as actionless video (45 + 5 held-out demos each).
-        data=DataConfig(suite="libero", actionless_tasks=("libero90",), num_workers=16, prefetch=16),
+        data=DataConfig(suite="libero", actionless_tasks=("libero90",), num_workers=16, prefetch=16,
+                        worker_processes=True),
         sva=SVAConfig(transformer=TransformerConfig(width=768, encoder_depth=12, decoder_depth=12, num_heads=12)),
         vae_stage=StageConfig(steps=50_000, batch_size=128, lr=2e-4, warmup_steps=1000),
         pretrain=StageConfig(steps=100_000, batch_size=256, lr=1e-4, warmup_steps=1000),

@@ -164,8 +164,11 @@ def test_resume_equals_uninterrupted(full_run, tmp_path):
     for name in ("config.json", "action_stats.json", "data.json", "vae"):  # the VAE stage as the full run left it
         src = os.path.join(cfg_full.run_dir, name)
         (shutil.copytree if os.path.isdir(src) else shutil.copy)(src, os.path.join(run_dir, name))
-    # With the closing probes warmed in a background thread (the GPU default; off on the CPU): the same result.
-    cfg = dataclasses.replace(cfg_full, run_dir=run_dir, resume=True, max_steps_per_invocation=2, warm_probe="on")
+    # With the closing probes warmed in a background thread (the GPU default; off on the CPU) and the loader's
+    # workers processes (the gpu preset's) instead of threads: the same result.
+    data = dataclasses.replace(cfg_full.data, worker_processes=True)
+    cfg = dataclasses.replace(cfg_full, run_dir=run_dir, resume=True, max_steps_per_invocation=2, warm_probe="on",
+                              data=data)
     first = trainer.train(cfg, progress=False)
     assert "stopped_early" in first and "pretrain" in first and "finetune" not in first
     assert checkpoint.stage_done(run_dir, "pretrain")["step"] == 2
@@ -721,20 +724,23 @@ def test_video_head_runs_on_every_window_only_where_a_batch_may_lack_actions(dat
 def test_loader_bench_measures_the_stage_loader_now_and_as_before(data_dir, tmp_path, capsys):
     out = tmp_path / "loader.json"
     argv = ["loader", "--preset", "tiny", "--data-dir", data_dir, "--batches", "3", "--warmup", "1",
-            "--workers", "1", "2", "--out", str(out)]
+            "--workers", "1", "2", "--launch-probe", "--out", str(out)]
     bench.main(argv)
     doc = json.loads(out.read_text())
     assert doc["model"] == "dp_tr" and doc["frames_read"] == [2, 0] and not doc["latent_cache"]
-    assert doc["data_dir"] == data_dir and doc["epoch_windows"] > 0
+    assert doc["data_dir"] == data_dir and doc["epoch_windows"] > 0 and doc["worker_processes"] is False
     now, before = doc["variants"]["now"], doc["variants"]["before"]
     # Now: uint8 images, the two observation frames alone; before: float32 images, so four times the bytes.
     assert now["bytes_per_batch"] * 3 < before["bytes_per_batch"]
     assert all(row[f"batches_per_s_{w}_workers"] > 0 and row["host_ms_per_batch"] > 0
                for row in (now, before) for w in (1, 2))
+    # --launch-probe: a small program's launch, alone and beside each worker count's loader
+    assert all(row[k] > 0 for row in (now, before) for k in ("launch_ms_alone", "launch_ms_1_workers", "launch_ms_2_workers"))
     bench.main(["loader", "--preset", "tiny", "--model", "sva", "--data-dir", data_dir, "--batches", "2",
-                "--warmup", "0", "--no-before", "--steps", "2", "--out", str(out)])
+                "--warmup", "0", "--no-before", "--steps", "2", "--processes", "True", "--out", str(out)])
     doc = json.loads(out.read_text())
     assert doc["latent_cache"] and doc["frames_read"] is None and list(doc["variants"]) == ["now"]
+    assert doc["worker_processes"] is True  # --processes True: the loader's workers (and the step loop's) processes
     # --steps: the finetune step in the trainer's loop on a fixed batch, beside the loader, fed by it
     loop = doc["step_loop"]
     assert loop["steps"] == 2 and loop["compile_s"] > 0 and loop["batch_size"] == doc["batch_size"]

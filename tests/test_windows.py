@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 
 import h5py
 import jax
@@ -226,6 +227,34 @@ def test_loader_resumes_exactly_from_its_state(robot):
         assert all(_same(next(resumed), e) for e in expected)
         with pytest.raises(ValueError, match="data or window spec changed"):
             resumed.set_state({**state, "epoch_size": epoch_size + 1})
+
+
+def test_worker_processes_give_the_threads_batches_and_resume_alike(robot, tmp_path):
+    path, _ = robot
+    other, _ = _robot_file(tmp_path / "other.hdf5", count=2, length=30, seed=21, language="open the drawer")
+    sources = [loader.Source(path), loader.Source(other, weight=1.0)]
+    rng = np.random.default_rng(0)
+    with loader.Loader(sources, prefetch=0) as probe:  # a latent table per source: (T, 2, 2, 4) per demo
+        tables = [{name: rng.normal(size=(d.demos[name].num_samples, 2, 2, 4)).astype(np.float32)
+                   for name in d.demos} for d in probe._datasets]
+    kwargs = dict(batch_size=6, seed=4, frame_latents=tables, float_images=False)
+    with loader.Loader(sources, num_workers=2, prefetch=3, **kwargs) as threads, \
+            loader.Loader(sources, num_workers=2, prefetch=3, processes=True, **kwargs) as procs:
+        blocks = [h[0] for h in procs._shared.handles]
+        assert all(os.path.exists(f"/dev/shm/{b}") for b in blocks)
+        assert all(_same(next(threads), next(procs)) for _ in range(4))
+        state = threads.get_state()
+        assert procs.get_state() == state
+        expected = [next(threads) for _ in range(2)]
+        procs.set_state({**state, "seed": 9})  # another seed: the workers follow it
+        with loader.Loader(sources, prefetch=0, **{**kwargs, "seed": 9}) as fresh:
+            fresh.set_state({**state, "seed": 9})
+            assert _same(next(procs), next(fresh))
+        procs.set_state(state)
+        assert all(_same(next(procs), e) for e in expected)
+    assert not any(os.path.exists(f"/dev/shm/{b}") for b in blocks)  # close freed the shared tables
+    with pytest.raises(ValueError, match="differ in dtype or frame shape"):
+        loader.SharedTables([{"a": np.zeros((3, 2)), "b": np.zeros((3, 4))}])
 
 
 def test_throughput_measurement(robot):

@@ -17,6 +17,13 @@ Images leave the windows as uint8 and become float32 in [-1, 1] only when a
 batch is assembled; ``float_images=False`` keeps them uint8, as the trainer does: its step converts
 them on the device (:func:`batch_images_to_float`), which takes that work off the host's loader
 threads (about 40 % of a `gpu`-preset DP-Tr batch's host time) and sends a quarter of the bytes.
+
+Workers are threads, or with ``processes=True`` processes (started by a fork server, each with its own
+read-only copy of the files and the latent tables in shared memory, :class:`SharedTables`). A batch's
+host work is mostly Python holding the interpreter lock, and the training loop's thread needs that lock
+to launch each step: on an H100 a `gpu`-preset SVA finetune step took 67 ms on a batch left on the
+device and 127 ms beside twelve loader threads (``python -m sva_jax.bench loader --steps``), so the
+`gpu` preset's workers are processes. The batches are the same either way.
 """
 
 from __future__ import annotations
@@ -24,8 +31,10 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import dataclasses
+import multiprocessing
 import threading
 import time
+from multiprocessing import shared_memory
 from typing import Any, Sequence
 
 import numpy as np
@@ -75,7 +84,8 @@ class Loader:
     source_id (B,) int32 into ``sources``; t (B,) and trace_span (B,2) int32; with ``spec.proprio``,
     proprio (B, D) float32 (normalized with ``proprio_stats``, computed from the train split when not given).
     ``frames_read`` = (k, m): history holds only the last k frames and future the first m
-    (:func:`windows.cut_window`); the same windows otherwise.
+    (:func:`windows.cut_window`); the same windows otherwise. ``processes``: the ``num_workers`` workers are
+    processes instead of threads (see the module docstring); the same batches.
     """
 
     def __init__(
@@ -92,6 +102,7 @@ class Loader:
         frame_latents: Sequence[dict | None] | None = None,
         frames_read: tuple[int, int] | None = None,
         proprio_stats: windows.ActionStats | None = None,
+        processes: bool = False,
     ):
         if not sources:
             raise ValueError("Loader needs at least one source")
@@ -101,6 +112,8 @@ class Loader:
         self.float_images = float_images
         self.prefetch = int(prefetch)
         self.frames_read = None if frames_read is None else tuple(int(v) for v in frames_read)
+        self.load_images = load_images
+        self._shared: SharedTables | None = None
         # Per source: demo -> cached VAE moments of its frames (history / future become latents), or None.
         self.frame_latents = tuple(frame_latents) if frame_latents is not None else (None,) * len(self.sources)
         if len(self.frame_latents) != len(self.sources):
@@ -112,13 +125,13 @@ class Loader:
                     hdf5.read_dataset(s.path, load_images=load_images, flip_vertical=s.flip_vertical,
                                       actionless=s.actionless)
                 )
-            self._setup(seed, action_stats, num_workers, proprio_stats)
+            self._setup(seed, action_stats, num_workers, proprio_stats, processes)
         except BaseException:
             self.close()
             raise
 
     def _setup(self, seed: int, action_stats: windows.ActionStats | None, num_workers: int,
-               proprio_stats: windows.ActionStats | None = None) -> None:
+               proprio_stats: windows.ActionStats | None = None, processes: bool = False) -> None:
         sizes = {self.spec.image_hw or d.info.image_hw for d in self._datasets}
         if len(sizes) > 1:
             listing = ", ".join(f"{d.info.path}: {d.info.image_hw}" for d in self._datasets)
@@ -158,7 +171,19 @@ class Loader:
         self._epoch_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._epoch_lock = threading.Lock()  # workers of adjacent epochs share the cache
         self._state = {"epoch": 0, "position": 0}
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, num_workers)) if self.prefetch else None
+        self._pool = None
+        if self.prefetch and processes:
+            self._shared = SharedTables(self.frame_latents)
+            recipe = dict(sources=self.sources, spec=self.spec, batch_size=self.batch_size, seed=self.seed,
+                          action_stats=self.action_stats, float_images=self.float_images,
+                          load_images=self.load_images, frames_read=self.frames_read,
+                          proprio_stats=self.proprio_stats, frame_latents=self._shared.handles)
+            context = multiprocessing.get_context("forkserver")
+            context.set_forkserver_preload([__name__])  # the server imports this once; each worker forks from it
+            self._pool = concurrent.futures.ProcessPoolExecutor(max(1, num_workers), mp_context=context,
+                                                                initializer=_start_worker, initargs=(recipe,))
+        elif self.prefetch:
+            self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, num_workers))
         self._inflight: collections.deque = collections.deque()
         self._next_submit = dict(self._state)
 
@@ -253,7 +278,11 @@ class Loader:
 
     def _fill(self) -> None:
         while len(self._inflight) < self.prefetch:
-            self._inflight.append(self._pool.submit(self.batch_at, dict(self._next_submit)))
+            if self._shared is not None:  # a worker process: its own loader, told the seed and the position
+                future = self._pool.submit(_worker_batch, self.seed, dict(self._next_submit))
+            else:
+                future = self._pool.submit(self.batch_at, dict(self._next_submit))
+            self._inflight.append(future)
             self._next_submit = self._advance(self._next_submit, self.batch_size)
 
     def get_state(self) -> dict:
@@ -281,11 +310,15 @@ class Loader:
         self._next_submit = dict(self._state)
 
     def close(self) -> None:
-        """Stop the workers and close the files."""
+        """Stop the workers, free the shared tables and close the files."""
         pool = getattr(self, "_pool", None)
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+        shared = getattr(self, "_shared", None)
+        if shared is not None:
+            shared.close()
+            self._shared = None
         for dataset in self._datasets:
             dataset.close()
 
@@ -294,6 +327,76 @@ class Loader:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class SharedTables:
+    """Latent tables (per source: demo -> (T, ...) array, or None) copied once into shared memory, one block
+    per source, for worker processes to read without a copy each. ``handles``: what a worker needs to
+    :meth:`attach` (picklable). The creator frees the blocks with :meth:`close`."""
+
+    def __init__(self, tables: Sequence[dict | None]):
+        self._blocks: list[shared_memory.SharedMemory] = []
+        self.handles: list[tuple | None] = []
+        try:
+            for table in tables:
+                self.handles.append(None if table is None else self._share(table))
+        except BaseException:
+            self.close()
+            raise
+
+    def _share(self, table: dict) -> tuple:
+        names = list(table)
+        arrays = [np.asarray(table[n]) for n in names]
+        dtype, tail = arrays[0].dtype, arrays[0].shape[1:]
+        if any(a.dtype != dtype or a.shape[1:] != tail for a in arrays):
+            raise ValueError(f"a latent table's arrays differ in dtype or frame shape ({dtype}, {tail} first)")
+        lengths = [len(a) for a in arrays]
+        block = shared_memory.SharedMemory(create=True, size=max(1, sum(a.nbytes for a in arrays)))
+        self._blocks.append(block)
+        flat = np.ndarray((sum(lengths),) + tail, dtype, buffer=block.buf)
+        np.concatenate(arrays, out=flat)
+        del flat  # no view may outlive the block's close
+        return block.name, dtype.str, tail, names, lengths
+
+    @staticmethod
+    def attach(handle: tuple | None) -> tuple[shared_memory.SharedMemory | None, dict | None]:
+        """(the block, demo -> read-only view) of a handle; keep the block while the views are used."""
+        if handle is None:
+            return None, None
+        name, dtype, tail, names, lengths = handle
+        block = shared_memory.SharedMemory(name=name)
+        flat = np.ndarray((sum(lengths),) + tuple(tail), np.dtype(dtype), buffer=block.buf)
+        flat.flags.writeable = False
+        return block, dict(zip(names, np.split(flat, np.cumsum(lengths)[:-1])))
+
+    def close(self) -> None:
+        for block in self._blocks:
+            block.close()
+            block.unlink()
+        self._blocks = []
+
+
+_WORKER: dict = {}  # in a worker process: its loader (and the shared blocks its tables view)
+
+
+def _start_worker(recipe: dict) -> None:
+    """A worker process's initializer: a loader of its own (no workers) on the parent's sources, statistics
+    and shared latent tables, so :func:`_worker_batch` computes exactly the parent's ``batch_at``. JAX, which
+    host-side helpers use here and there (rescaling trace pixels), is kept to the CPU: a worker never takes
+    memory on the parent's accelerator."""
+    import jax
+
+    jax.config.update("jax_platforms", "cpu")
+    attached = [SharedTables.attach(h) for h in recipe.pop("frame_latents")]
+    _WORKER["blocks"] = [b for b, _ in attached if b is not None]
+    _WORKER["loader"] = Loader(prefetch=0, frame_latents=[t for _, t in attached], **recipe)
+
+
+def _worker_batch(seed: int, state: dict) -> dict:
+    loader = _WORKER["loader"]
+    if seed != loader.seed:  # set_state gave the parent another seed
+        loader.seed, loader._epoch_cache = seed, {}
+    return loader.batch_at(state)
 
 
 def measure_throughput(loader: Loader, num_batches: int = 20, warmup: int = 2) -> dict:

@@ -33,7 +33,9 @@ from sva_jax.train import sharding
 
 # Fields that may differ between a run and the invocation that resumes it.
 RESUME_FREE_FIELDS = {"resume", "overwrite", "stage", "run_dir", "max_steps_per_invocation", "time_limit_s",
-                      "log_every", "checkpoint_every", "sample_every", "keep_checkpoints", "warm_probe"}
+                      "log_every", "checkpoint_every", "sample_every", "keep_checkpoints", "warm_probe",
+                      # how the loader works, not what it gives (its batches do not depend on them)
+                      "data.num_workers", "data.prefetch", "data.worker_processes"}
 
 
 class RunFolderError(ValueError):
@@ -84,7 +86,7 @@ def prepare_run_dir(cfg: TrainConfig) -> str:
     elif occupied and not wipe:
         saved = load_config(run_dir)
         same = config_lib.diff(config_lib.canonical(saved), config_lib.canonical(cfg))
-        changed = [f for f in same if f.split(".")[0] not in RESUME_FREE_FIELDS]
+        changed = [f for f in same if f not in RESUME_FREE_FIELDS and f.split(".")[0] not in RESUME_FREE_FIELDS]
         if changed:
             raise RunFolderError(
                 f"{run_dir}/config.json was written by a different config (fields {', '.join(changed)}); "

@@ -469,7 +469,7 @@ def stage_loader(cfg: TrainConfig, program: programs.Program, stats: windows.Act
     """The loader a stage trains from: images left uint8 for the step to convert on the device, only the
     frames the program reads, ``tables`` its latent cache. ``overrides``: Loader arguments, for benchmarks."""
     kwargs = dict(action_stats=stats, num_workers=cfg.data.num_workers, prefetch=cfg.data.prefetch,
-                  float_images=False, frame_latents=tables, frames_read=program.frames_read)
+                  processes=cfg.data.worker_processes, float_images=False, frame_latents=tables, frames_read=program.frames_read)
     return Loader(program.sources, programs.window_spec(cfg), batch_size=batch_size, seed=seed,
                   **{**kwargs, **overrides})
 
