@@ -608,6 +608,10 @@ def bench_loader(b: LoaderBench) -> dict:
             row["host_ms_per_batch"] = 1000 * host / b.batches  # one thread: the host work of a batch
             row["to_device_ms_per_batch"] = 1000 * put / b.batches
             row["bytes_per_batch"] = int(sum(np.asarray(v).nbytes for v in inputs.values()))
+            # the same bytes as one buffer, and one tiny array: a copy's bandwidth against its fixed cost
+            row["to_device_ms_one_buffer"] = _put_ms(np.ones(row["bytes_per_batch"], np.uint8), device, b.batches)
+            row["to_device_ms_small_array"] = _put_ms(np.ones(16, np.float32), device, b.batches)
+            row["arrays_per_batch"] = len(inputs)
         for w in b.workers or (cfg.data.num_workers,):
             with trainer.stage_loader(cfg, program, stats, rows, b.seed, tables, num_workers=w, **over) as loader:
                 row[f"batches_per_s_{w}_workers"] = loader_lib.measure_throughput(loader, b.batches, b.warmup)[
@@ -621,6 +625,17 @@ def bench_loader(b: LoaderBench) -> dict:
     if b.steps:
         results["step_loop"] = step_loop(cfg, program, stats, tables, b.stage, b.steps, b.seed)
     return results
+
+
+def _put_ms(array: np.ndarray, device, repeats: int) -> float:
+    """Mean ms to copy ``array`` to ``device`` and wait for it (a fresh host array each time)."""
+    total = 0.0
+    for _ in range(repeats):
+        host = array.copy()
+        t = time.perf_counter()
+        jax.block_until_ready(jax.device_put(host, device))
+        total += time.perf_counter() - t
+    return 1000 * total / repeats
 
 
 def launch_ms(loader=None, launches: int = 200, leaves: int = 400) -> float:

@@ -732,6 +732,7 @@ def test_loader_bench_measures_the_stage_loader_now_and_as_before(data_dir, tmp_
     now, before = doc["variants"]["now"], doc["variants"]["before"]
     # Now: uint8 images, the two observation frames alone; before: float32 images, so four times the bytes.
     assert now["bytes_per_batch"] * 3 < before["bytes_per_batch"]
+    assert now["to_device_ms_one_buffer"] > 0 and now["to_device_ms_small_array"] > 0 and now["arrays_per_batch"] >= 2
     assert all(row[f"batches_per_s_{w}_workers"] > 0 and row["host_ms_per_batch"] > 0
                for row in (now, before) for w in (1, 2))
     # --launch-probe: a small program's launch, alone and beside each worker count's loader
