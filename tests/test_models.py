@@ -423,6 +423,27 @@ def test_vae_shapes_and_latent_scale():
         vae_lib.VAEConfig(ch=8, norm_groups=32)
 
 
+def test_vae_in_bfloat16_keeps_float32_parameters_and_outputs_close_to_float32():
+    cfg = vae_lib.VAEConfig.tiny()
+    half = dataclasses.replace(cfg, compute_dtype="bfloat16")
+    params = vae_lib.init(jax.random.PRNGKey(0), cfg)
+    assert jax.tree.structure(vae_lib.init(jax.random.PRNGKey(0), half)) == jax.tree.structure(params)
+    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree.leaves(vae_lib.init(jax.random.PRNGKey(0), half)))
+    x = cfg.fake_batch(jax.random.PRNGKey(1), 3)
+    full = vae_lib.encode(params, x, cfg)
+    mean, logvar = vae_lib.encode(params, x, half)
+    assert mean.dtype == logvar.dtype == jnp.float32  # the moments leave in float32
+    assert 0 < max_abs(mean - full[0]) <= 0.05 * max_abs(full[0]) + 1e-3  # bfloat16's rounding, not another net
+    recon = vae_lib.decode(params, full[0], half)
+    assert recon.dtype == jnp.float32 and max_abs(recon - vae_lib.decode(params, full[0], cfg)) < 0.05
+    hlo = jax.jit(lambda p, im: vae_lib.encode(p, im, half)).lower(params, x).as_text()
+    assert "bf16" in hlo and "bf16" not in jax.jit(lambda p, im: vae_lib.encode(p, im, cfg)).lower(params, x).as_text()
+    (_, metrics), grads = jax.value_and_grad(vae_lib.loss, has_aux=True)(params, x, jax.random.PRNGKey(2), half)
+    assert all(g.dtype == jnp.float32 for g in jax.tree.leaves(grads)) and np.isfinite(float(metrics["loss"]))
+    with pytest.raises(ValueError, match="compute_dtype"):
+        vae_lib.VAEConfig(compute_dtype="float16")
+
+
 def test_vae_loss_decreases():
     cfg = vae_lib.VAEConfig.tiny()
     params = vae_lib.init(jax.random.PRNGKey(0), cfg)

@@ -16,7 +16,8 @@ those of MAR's pretrained kl16 at the same size.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+import functools
+from typing import Any, Literal
 
 import flax.linen as nn
 import jax
@@ -46,8 +47,13 @@ class VAEConfig:
     # broad image data, ours only on this project's frames, and one never shown a trace decodes it as a
     # tabletop (BUILD_NOTES.md, "A VAE that has seen traces"). 0: frames only.
     trace_fraction: float = 0.0
+    # Convolutions, dense layers and norms compute in this type ("bfloat16": mixed precision, float32 parameters;
+    # GroupNorm's statistics, attention's softmax and the moments and reconstructions it returns stay float32)
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
 
     def __post_init__(self):
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"VAEConfig.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
         if self.recon_loss not in ("l1", "l2"):
             raise ValueError(f"VAEConfig.recon_loss must be 'l1' or 'l2', got {self.recon_loss!r}")
         for m in self.ch_mult:
@@ -66,6 +72,10 @@ class VAEConfig:
     def latent_size(self) -> int:
         return self.image_size // self.downsample
 
+    @property
+    def dtype(self) -> Any:
+        return jnp.dtype(self.compute_dtype)
+
     @classmethod
     def tiny(cls, **overrides) -> "VAEConfig":
         """16x16 images -> 4x4x4 latents, a few thousand parameters."""
@@ -82,14 +92,17 @@ class ResnetBlock(nn.Module):
     out_ch: int
     groups: int
     dropout: float
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: Array, train: bool) -> Array:
-        h = nn.Conv(self.out_ch, (3, 3), name="conv1")(nn.swish(nn.GroupNorm(self.groups, name="norm1")(x)))
-        h = nn.swish(nn.GroupNorm(self.groups, name="norm2")(h))
-        h = nn.Conv(self.out_ch, (3, 3), name="conv2")(nn.Dropout(self.dropout, deterministic=not train)(h))
+        conv = functools.partial(nn.Conv, dtype=self.dtype)
+        norm = functools.partial(nn.GroupNorm, self.groups, dtype=self.dtype)
+        h = conv(self.out_ch, (3, 3), name="conv1")(nn.swish(norm(name="norm1")(x)))
+        h = nn.swish(norm(name="norm2")(h))
+        h = conv(self.out_ch, (3, 3), name="conv2")(nn.Dropout(self.dropout, deterministic=not train)(h))
         if x.shape[-1] != self.out_ch:
-            x = nn.Conv(self.out_ch, (1, 1), name="shortcut")(x)
+            x = conv(self.out_ch, (1, 1), name="shortcut")(x)
         return x + h
 
 
@@ -97,14 +110,16 @@ class AttnBlock(nn.Module):
     """Single-head self-attention over all spatial positions."""
 
     groups: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: Array) -> Array:
         b, hh, ww, c = x.shape
-        h = nn.GroupNorm(self.groups, name="norm")(x).reshape(b, hh * ww, c)
-        q, k, v = (nn.Dense(c, name=n)(h) for n in ("q", "k", "v"))
-        att = jax.nn.softmax(jnp.einsum("bic,bjc->bij", q, k) / jnp.sqrt(c), axis=-1)
-        out = nn.Dense(c, name="proj")(jnp.einsum("bij,bjc->bic", att, v))
+        h = nn.GroupNorm(self.groups, dtype=self.dtype, name="norm")(x).reshape(b, hh * ww, c)
+        q, k, v = (nn.Dense(c, dtype=self.dtype, name=n)(h) for n in ("q", "k", "v"))
+        scores = jnp.einsum("bic,bjc->bij", q, k).astype(jnp.float32) / jnp.sqrt(c)
+        att = jax.nn.softmax(scores, axis=-1).astype(self.dtype)
+        out = nn.Dense(c, dtype=self.dtype, name="proj")(jnp.einsum("bij,bjc->bic", att, v))
         return x + out.reshape(b, hh, ww, c)
 
 
@@ -116,10 +131,10 @@ class MidBlock(nn.Module):
     @nn.compact
     def __call__(self, h: Array, train: bool) -> Array:
         c = self.cfg
-        h = ResnetBlock(h.shape[-1], c.norm_groups, c.dropout, name="block1")(h, train)
+        h = ResnetBlock(h.shape[-1], c.norm_groups, c.dropout, c.dtype, name="block1")(h, train)
         if c.mid_attention:
-            h = AttnBlock(c.norm_groups, name="attn")(h)
-        return ResnetBlock(h.shape[-1], c.norm_groups, c.dropout, name="block2")(h, train)
+            h = AttnBlock(c.norm_groups, c.dtype, name="attn")(h)
+        return ResnetBlock(h.shape[-1], c.norm_groups, c.dropout, c.dtype, name="block2")(h, train)
 
 
 class Encoder(nn.Module):
@@ -128,17 +143,18 @@ class Encoder(nn.Module):
     @nn.compact
     def __call__(self, x: Array, train: bool) -> tuple[Array, Array]:
         c = self.cfg
-        h = nn.Conv(c.ch, (3, 3), name="conv_in")(x)
+        conv = functools.partial(nn.Conv, dtype=c.dtype)
+        h = conv(c.ch, (3, 3), name="conv_in")(x)
         for level, mult in enumerate(c.ch_mult):
             for i in range(c.num_res_blocks):
-                h = ResnetBlock(c.ch * mult, c.norm_groups, c.dropout, name=f"down{level}_block{i}")(h, train)
+                h = ResnetBlock(c.ch * mult, c.norm_groups, c.dropout, c.dtype, name=f"down{level}_block{i}")(h, train)
             if level != len(c.ch_mult) - 1:
                 # Asymmetric (0, 1) padding + stride 2 halves the size exactly, as in LDM.
-                h = nn.Conv(h.shape[-1], (3, 3), strides=2, padding=((0, 1), (0, 1)), name=f"down{level}_sample")(h)
+                h = conv(h.shape[-1], (3, 3), strides=2, padding=((0, 1), (0, 1)), name=f"down{level}_sample")(h)
         h = MidBlock(c, name="mid")(h, train)
-        h = nn.swish(nn.GroupNorm(c.norm_groups, name="norm_out")(h))
-        moments = nn.Conv(2 * c.latent_channels, (3, 3), name="conv_out")(h)
-        moments = nn.Conv(2 * c.latent_channels, (1, 1), name="quant_conv")(moments)
+        h = nn.swish(nn.GroupNorm(c.norm_groups, dtype=c.dtype, name="norm_out")(h))
+        moments = conv(2 * c.latent_channels, (3, 3), name="conv_out")(h)
+        moments = conv(2 * c.latent_channels, (1, 1), name="quant_conv")(moments).astype(jnp.float32)
         mean, logvar = jnp.split(moments, 2, axis=-1)
         return mean, jnp.clip(logvar, -30.0, 20.0)
 
@@ -149,18 +165,20 @@ class Decoder(nn.Module):
     @nn.compact
     def __call__(self, z: Array, train: bool) -> Array:
         c = self.cfg
-        z = nn.Conv(c.latent_channels, (1, 1), name="post_quant_conv")(z)
-        h = nn.Conv(c.ch * c.ch_mult[-1], (3, 3), name="conv_in")(z)
+        conv = functools.partial(nn.Conv, dtype=c.dtype)
+        z = conv(c.latent_channels, (1, 1), name="post_quant_conv")(z)
+        h = conv(c.ch * c.ch_mult[-1], (3, 3), name="conv_in")(z)
         h = MidBlock(c, name="mid")(h, train)
         for level in reversed(range(len(c.ch_mult))):
             for i in range(c.num_res_blocks + 1):
-                h = ResnetBlock(c.ch * c.ch_mult[level], c.norm_groups, c.dropout, name=f"up{level}_block{i}")(h, train)
+                h = ResnetBlock(c.ch * c.ch_mult[level], c.norm_groups, c.dropout, c.dtype,
+                                name=f"up{level}_block{i}")(h, train)
             if level != 0:
                 b, hh, ww, ch = h.shape
                 h = jax.image.resize(h, (b, 2 * hh, 2 * ww, ch), "nearest")
-                h = nn.Conv(ch, (3, 3), name=f"up{level}_sample")(h)
-        h = nn.swish(nn.GroupNorm(c.norm_groups, name="norm_out")(h))
-        return nn.Conv(3, (3, 3), name="conv_out")(h)
+                h = conv(ch, (3, 3), name=f"up{level}_sample")(h)
+        h = nn.swish(nn.GroupNorm(c.norm_groups, dtype=c.dtype, name="norm_out")(h))
+        return conv(3, (3, 3), name="conv_out")(h).astype(jnp.float32)
 
 
 class AutoencoderKL(nn.Module):
