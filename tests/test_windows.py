@@ -240,8 +240,8 @@ def test_worker_processes_give_the_threads_batches_and_resume_alike(robot, tmp_p
     kwargs = dict(batch_size=6, seed=4, frame_latents=tables, float_images=False)
     with loader.Loader(sources, num_workers=2, prefetch=3, **kwargs) as threads, \
             loader.Loader(sources, num_workers=2, prefetch=3, processes=True, **kwargs) as procs:
-        blocks = [h[0] for h in procs._shared.handles]
-        assert all(os.path.exists(f"/dev/shm/{b}") for b in blocks)
+        files = [h[0] for h in procs._shared.handles]
+        assert len(files) == 2 and all(os.path.exists(f) for f in files)
         assert all(_same(next(threads), next(procs)) for _ in range(4))
         state = threads.get_state()
         assert procs.get_state() == state
@@ -252,7 +252,7 @@ def test_worker_processes_give_the_threads_batches_and_resume_alike(robot, tmp_p
             assert _same(next(procs), next(fresh))
         procs.set_state(state)
         assert all(_same(next(procs), e) for e in expected)
-    assert not any(os.path.exists(f"/dev/shm/{b}") for b in blocks)  # close freed the shared tables
+    assert not any(os.path.exists(f) for f in files)  # close deleted the shared tables
     with pytest.raises(ValueError, match="differ in dtype or frame shape"):
         loader.SharedTables([{"a": np.zeros((3, 2)), "b": np.zeros((3, 4))}])
 

@@ -19,7 +19,7 @@ them on the device (:func:`batch_images_to_float`), which takes that work off th
 threads (about 40 % of a `gpu`-preset DP-Tr batch's host time) and sends a quarter of the bytes.
 
 Workers are threads, or with ``processes=True`` processes (started by a fork server, each with its own
-read-only copy of the files and the latent tables in shared memory, :class:`SharedTables`). A batch's
+read-only copy of the files and the latent tables mapped from one file each, :class:`SharedTables`). A batch's
 host work is mostly Python holding the interpreter lock, and the training loop's thread needs that lock
 to launch each step: on an H100 a `gpu`-preset SVA finetune step took 67 ms on a batch left on the
 device and 127 ms beside twelve loader threads (``python -m sva_jax.bench loader --steps``), so the
@@ -32,9 +32,12 @@ import collections
 import concurrent.futures
 import dataclasses
 import multiprocessing
+import os
+import shutil
+import tempfile
 import threading
 import time
-from multiprocessing import shared_memory
+import weakref
 from typing import Any, Sequence
 
 import numpy as np
@@ -310,7 +313,7 @@ class Loader:
         self._next_submit = dict(self._state)
 
     def close(self) -> None:
-        """Stop the workers, free the shared tables and close the files."""
+        """Stop the workers, delete the shared tables and close the files."""
         pool = getattr(self, "_pool", None)
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)
@@ -330,53 +333,51 @@ class Loader:
 
 
 class SharedTables:
-    """Latent tables (per source: demo -> (T, ...) array, or None) copied once into shared memory, one block
-    per source, for worker processes to read without a copy each. ``handles``: what a worker needs to
-    :meth:`attach` (picklable). The creator frees the blocks with :meth:`close`."""
+    """Latent tables (per source: demo -> (T, ...) array, or None) written once, one ``.npy`` file per source
+    in a temporary folder, for worker processes to map read-only: the pages are the system's file cache, one
+    copy for every process, with no size limit of its own (a container's ``/dev/shm`` is often 64 MB, less
+    than a suite's tables). ``handles``: what a worker needs to :meth:`attach` (picklable). The creator
+    deletes the folder with :meth:`close` (also at interpreter exit)."""
 
     def __init__(self, tables: Sequence[dict | None]):
-        self._blocks: list[shared_memory.SharedMemory] = []
+        self.folder = tempfile.mkdtemp(prefix="sva_jax_tables_")
+        self._cleanup = weakref.finalize(self, shutil.rmtree, self.folder, ignore_errors=True)
         self.handles: list[tuple | None] = []
         try:
-            for table in tables:
-                self.handles.append(None if table is None else self._share(table))
+            for i, table in enumerate(tables):
+                self.handles.append(None if table is None else self._share(table, f"{i}.npy"))
         except BaseException:
             self.close()
             raise
 
-    def _share(self, table: dict) -> tuple:
+    def _share(self, table: dict, name: str) -> tuple:
         names = list(table)
         arrays = [np.asarray(table[n]) for n in names]
         dtype, tail = arrays[0].dtype, arrays[0].shape[1:]
         if any(a.dtype != dtype or a.shape[1:] != tail for a in arrays):
             raise ValueError(f"a latent table's arrays differ in dtype or frame shape ({dtype}, {tail} first)")
         lengths = [len(a) for a in arrays]
-        block = shared_memory.SharedMemory(create=True, size=max(1, sum(a.nbytes for a in arrays)))
-        self._blocks.append(block)
-        flat = np.ndarray((sum(lengths),) + tail, dtype, buffer=block.buf)
+        path = os.path.join(self.folder, name)
+        flat = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=(sum(lengths),) + tail)
         np.concatenate(arrays, out=flat)
-        del flat  # no view may outlive the block's close
-        return block.name, dtype.str, tail, names, lengths
+        flat.flush()
+        del flat
+        return path, names, lengths
 
     @staticmethod
-    def attach(handle: tuple | None) -> tuple[shared_memory.SharedMemory | None, dict | None]:
-        """(the block, demo -> read-only view) of a handle; keep the block while the views are used."""
+    def attach(handle: tuple | None) -> dict | None:
+        """demo -> read-only view of a handle's table (mapped, not read)."""
         if handle is None:
-            return None, None
-        name, dtype, tail, names, lengths = handle
-        block = shared_memory.SharedMemory(name=name)
-        flat = np.ndarray((sum(lengths),) + tuple(tail), np.dtype(dtype), buffer=block.buf)
-        flat.flags.writeable = False
-        return block, dict(zip(names, np.split(flat, np.cumsum(lengths)[:-1])))
+            return None
+        path, names, lengths = handle
+        flat = np.load(path, mmap_mode="r")
+        return dict(zip(names, np.split(flat, np.cumsum(lengths)[:-1])))
 
     def close(self) -> None:
-        for block in self._blocks:
-            block.close()
-            block.unlink()
-        self._blocks = []
+        self._cleanup()
 
 
-_WORKER: dict = {}  # in a worker process: its loader (and the shared blocks its tables view)
+_WORKER: dict = {}  # in a worker process: its loader
 
 
 def _start_worker(recipe: dict) -> None:
@@ -387,9 +388,8 @@ def _start_worker(recipe: dict) -> None:
     import jax
 
     jax.config.update("jax_platforms", "cpu")
-    attached = [SharedTables.attach(h) for h in recipe.pop("frame_latents")]
-    _WORKER["blocks"] = [b for b, _ in attached if b is not None]
-    _WORKER["loader"] = Loader(prefetch=0, frame_latents=[t for _, t in attached], **recipe)
+    tables = [SharedTables.attach(h) for h in recipe.pop("frame_latents")]
+    _WORKER["loader"] = Loader(prefetch=0, frame_latents=tables, **recipe)
 
 
 def _worker_batch(seed: int, state: dict) -> dict:
