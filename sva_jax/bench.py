@@ -645,15 +645,15 @@ def launch_ms(loader=None, launches: int = 200, leaves: int = 400) -> float:
     step = jax.jit(lambda xs: [x + 1 for x in xs], donate_argnums=0)
     state = step([jnp.zeros((8, 8)) for _ in range(leaves)])
     jax.block_until_ready(state)
-    stop = threading.Event()
+    stop, taker = threading.Event(), None
 
     def take():
         while not stop.is_set():
             next(loader)
 
-    taker = threading.Thread(target=take, daemon=True)
     if loader is not None:
         next(loader)  # workers started, the first batches on their way
+        taker = threading.Thread(target=take, daemon=True)
         taker.start()
     t = time.perf_counter()
     for _ in range(launches):
@@ -661,7 +661,7 @@ def launch_ms(loader=None, launches: int = 200, leaves: int = 400) -> float:
     jax.block_until_ready(state)
     seconds = time.perf_counter() - t
     stop.set()
-    if loader is not None:
+    if taker is not None:
         taker.join()
     return 1000 * seconds / launches
 

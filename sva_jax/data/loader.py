@@ -306,11 +306,14 @@ class Loader:
             future.cancel()
         concurrent.futures.wait(list(self._inflight))
         self._inflight.clear()
-        if int(state["seed"]) != self.seed:
-            self.seed = int(state["seed"])
-            self._epoch_cache = {}
+        self._use_seed(int(state["seed"]))
         self._state = {"epoch": int(state["epoch"]), "position": int(state["position"])}
         self._next_submit = dict(self._state)
+
+    def _use_seed(self, seed: int) -> None:
+        """Sample from ``seed`` from now on (the cached epochs were another seed's)."""
+        if seed != self.seed:
+            self.seed, self._epoch_cache = seed, {}
 
     def close(self) -> None:
         """Stop the workers, delete the shared tables and close the files."""
@@ -394,8 +397,7 @@ def _start_worker(recipe: dict) -> None:
 
 def _worker_batch(seed: int, state: dict) -> dict:
     loader = _WORKER["loader"]
-    if seed != loader.seed:  # set_state gave the parent another seed
-        loader.seed, loader._epoch_cache = seed, {}
+    loader._use_seed(seed)  # set_state may have given the parent another seed
     return loader.batch_at(state)
 
 
